@@ -1,0 +1,97 @@
+"""Checkpoints (orbax) and small atomic file writes.
+
+- `save_pytree(path, tree)`: orbax writes into a temporary directory and renames it into
+  place, so a checkpoint is either complete or absent.
+- `restore_pytree(path, target)`: refuses a checkpoint whose tree or array shapes do not fit
+  `target`, naming each differing leaf with both shapes.
+- `write_json(path, obj)`: temp file + `os.replace`, never a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable or does not fit the config."""
+
+
+def write_json(path, obj) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True, default=str)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_pytree(path, tree: Any) -> None:
+    path = pathlib.Path(path).absolute()
+    if path.exists():
+        raise CheckpointError(f"checkpoint {path} already exists; refusing to overwrite it")
+    tree = jax.device_get(tree)
+    with ocp.StandardCheckpointer() as ckptr:
+        ckptr.save(path, tree)
+        ckptr.wait_until_finished()
+
+
+def _path_str(kp) -> str:
+    """A key path as "a/0/b", the same for a dataclass field, a dict key and a list index
+    (orbax's metadata tree stores dataclasses and tuples as dicts and lists)."""
+    parts = []
+    for k in kp:
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return "/".join(parts)
+
+
+def restore_pytree(path, target: Any) -> Any:
+    """Restores `path` into the structure and shapes of `target` (arrays or ShapeDtypeStructs)."""
+    path = pathlib.Path(path).absolute()
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    with ocp.StandardCheckpointer() as ckptr:
+        try:
+            meta = ckptr.metadata(path)
+        except Exception as e:  # orbax raises several types for unreadable dirs
+            raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
+        meta_tree = getattr(meta, "item_metadata", meta)
+        meta_tree = getattr(meta_tree, "tree", meta_tree)
+        saved = {_path_str(kp): tuple(m.shape) for kp, m in
+                 jax.tree_util.tree_flatten_with_path(meta_tree)[0]}
+        wanted = {_path_str(kp): tuple(np.shape(x)) for kp, x in
+                  jax.tree_util.tree_flatten_with_path(target)[0]}
+        problems = []
+        for k in sorted(set(saved) | set(wanted)):
+            if k not in saved:
+                problems.append(f"{k}: missing from checkpoint (config expects {wanted[k]})")
+            elif k not in wanted:
+                problems.append(f"{k}: in checkpoint {saved[k]} but not in the config")
+            elif saved[k] != wanted[k]:
+                problems.append(f"{k}: checkpoint has shape {saved[k]}, config expects {wanted[k]}")
+        if problems:
+            shown = "; ".join(problems[:6]) + (f"; and {len(problems) - 6} more" if len(problems) > 6 else "")
+            raise CheckpointError(f"checkpoint {path} does not fit the config: {shown}")
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
+                                if not isinstance(x, jax.ShapeDtypeStruct) else x, target)
+        try:
+            return ckptr.restore(path, abstract)
+        except Exception as e:
+            raise CheckpointError(f"cannot restore checkpoint {path}: {e}") from e

@@ -1,0 +1,191 @@
+"""`python -m srlar_jax.train`: the command-line trainer.
+
+    python -m srlar_jax.train --env ant --phase train            # size picked from the devices
+    python -m srlar_jax.train --env hopper --size demo --num-seeds 2 --run-dir runs/h
+    python -m srlar_jax.train --env ant --help                   # every field, with the preset
+
+The run directory holds `config.json`, `metrics.csv` (a row per chunk and seed),
+`checkpoints/` (orbax, the last two chunks), `policy/` (the final SAC state of every seed) and
+`summary.json`. Each file is written whole or not at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+from typing import Annotated, Literal, Optional
+
+import jax
+import numpy as np
+import tyro
+
+from srlar_jax import checkpoint, config as config_lib, envs
+from srlar_jax.config import Config, ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Train SAC in the training phase (normal env) or the recovery phase of a task."""
+
+    config: Annotated[Config, tyro.conf.arg(name="")]
+    size: Literal["auto", "full", "demo"] = "auto"
+    """Preset size: full (GPU), demo (a CPU run of minutes) or auto (full iff a GPU/TPU is found)."""
+    run_dir: Optional[str] = None
+    """Where the run is written; default runs/<env>-<phase>-<time>."""
+    overwrite: bool = False
+    """Replace an existing, non-empty run directory."""
+    keep_checkpoints: int = 2
+    """Chunk checkpoints kept in run_dir/checkpoints."""
+
+
+def _pre_parse(argv):
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--env", default="ant")
+    p.add_argument("--phase", default="train")
+    p.add_argument("--size", default="auto")
+    known, _ = p.parse_known_args(argv)
+    return known
+
+
+def _git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=pathlib.Path(__file__).parent, timeout=5
+                              ).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def _fmt_steps(n: float) -> str:
+    return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k"
+
+
+def _fmt_time(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
+    if path.exists() and any(path.iterdir()):
+        if not overwrite:
+            raise SystemExit(f"error: run directory {path} exists and is not empty; pass "
+                             "--overwrite to replace it or choose another --run-dir")
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+
+
+def parse(argv=None) -> tuple[Args, str]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = _pre_parse(argv)
+    if pre.env not in envs.TASKS:
+        raise SystemExit(f"error: unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
+    if pre.size not in ("auto", "full", "demo"):
+        raise SystemExit(f"error: --size must be auto, full or demo, got {pre.size!r}")
+    size = config_lib.detect_size() if pre.size == "auto" else pre.size
+    try:
+        default = Args(config=config_lib.preset(pre.env, size, phase=pre.phase), size=pre.size)
+        args = tyro.cli(Args, default=default, args=argv)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    reason = (f"auto: JAX backend is {jax.default_backend()}" if pre.size == "auto"
+              else "chosen with --size")
+    return args, f"{size} ({reason})"
+
+
+def main(argv=None) -> int:
+    args, size_note = parse(argv)
+    cfg = args.config
+    from srlar_jax import train as train_lib  # after parsing: --help stays fast
+
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+    _prepare_run_dir(run_dir, args.overwrite)
+    command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
+    devices = jax.devices()
+    checkpoint.write_json(run_dir / "config.json", {
+        "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
+        "git_revision": _git_revision(), "devices": [str(d) for d in devices],
+        "device_kind": devices[0].device_kind})
+    print(f"srlar_jax: {cfg.env} / phase {cfg.phase} / size {size_note}", flush=True)
+    print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
+          f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
+          f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
+
+    trainer = train_lib.make_trainer(cfg)
+    init, chunk = train_lib.compiled_seed_functions(trainer)
+    keys = train_lib.seed_keys(cfg)
+    t0 = time.time()
+    rs = jax.block_until_ready(init(keys))
+    t_init = time.time() - t0
+    t1 = time.time()
+    chunk = chunk.lower(rs).compile()
+    t_compile = time.time() - t1
+    print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s; first training step at "
+          f"{time.time() - t0:.1f}s", flush=True)
+
+    csv_path = run_dir / "metrics.csv"
+    writer = None
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir(exist_ok=True)
+    chunk_times, last = [], {}
+    t_train = time.time()
+    with open(csv_path, "w", newline="") as f:
+        for c in range(cfg.num_chunks):
+            tc = time.time()
+            rs, m = chunk(rs)
+            m = jax.device_get(m)
+            dt = time.time() - tc
+            chunk_times.append(dt)
+            wall = time.time() - t0
+            steps = int(np.asarray(m["env_steps"])[0])
+            rows = [{"chunk": c + 1, "seed": s, "wall_time": round(wall, 3),
+                     "chunk_seconds": round(dt, 3),
+                     **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
+                    for s in range(cfg.num_seeds)]
+            if writer is None:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+            writer.writerows(rows)
+            f.flush()
+            os.fsync(f.fileno())
+            checkpoint.save_pytree(ckpt_dir / f"chunk_{c + 1:05d}", rs.sac)
+            old = sorted(ckpt_dir.glob("chunk_*"))[:-args.keep_checkpoints]
+            for p in old:
+                shutil.rmtree(p, ignore_errors=True)
+            sps = cfg.env_steps_per_chunk * cfg.num_seeds / dt
+            eta = np.mean(chunk_times[1:] or chunk_times) * (cfg.num_chunks - c - 1)
+            ev = np.asarray(m["eval/return"])
+            last = {k: np.asarray(v) for k, v in m.items()}
+            line = (f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | "
+                    f"{sps / 1e3:.1f}k steps/s | eval return {ev.mean():.1f}"
+                    + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
+                    + f" | train return {np.mean(m['train/return']):.1f}")
+            if cfg.phase == "recover":
+                line += f" | returned {np.mean(m['eval/returned_fraction']):.2f}"
+            print(line + f" | ETA {_fmt_time(eta)}", flush=True)
+
+    checkpoint.save_pytree(run_dir / "policy", rs.sac)
+    steady = chunk_times[1:] or chunk_times
+    summary = {
+        "command": command, "size": size_note, "device_kind": devices[0].device_kind,
+        "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
+        "env_steps_per_seed": int(last["env_steps"][0]),
+        "init_seconds": t_init, "compile_seconds": t_compile,
+        "train_seconds": time.time() - t_train, "total_seconds": time.time() - t0,
+        "steady_env_steps_per_second": cfg.env_steps_per_chunk * cfg.num_seeds / float(np.mean(steady)),
+        "final": {k: [float(x) for x in np.atleast_1d(v)] for k, v in last.items()},
+        "git_revision": _git_revision(),
+    }
+    checkpoint.write_json(run_dir / "summary.json", summary)
+    print(f"done in {_fmt_time(summary['total_seconds'])}: eval return "
+          f"{np.mean(last['eval/return']):.1f}, forward velocity "
+          f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)
+    return 0

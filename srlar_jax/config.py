@@ -1,0 +1,175 @@
+"""Run configuration: one frozen dataclass, validated when built, with presets per env.
+
+`preset(env, size)` gives the defaults for a task at a size: ``"full"`` for a GPU run,
+``"demo"`` for a small run on a CPU that ends in minutes. ``"auto"`` picks ``"full"`` when JAX
+sees a GPU or TPU and ``"demo"`` otherwise. The CLI (`python -m srlar_jax.train`) reads the
+preset and then lets every field be overridden (tyro; `--help` lists them all).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import jax
+
+from srlar_jax import envs
+from srlar_jax.sac import SACConfig
+
+Size = Literal["full", "demo"]
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; the message names the field and the allowed range."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"config field '{field}': {message}")
+        self.field = field
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A training run (either phase) of one task, over `num_seeds` seeds in one program."""
+
+    env: str = "ant"
+    """Task: one of ant, halfcheetah, hopper, walker2d."""
+    phase: Literal["train", "recover"] = "train"
+    """train: the normal task, episodes end on leaving the training distribution.
+    recover: spawn out of distribution, reward 0 while OOD."""
+    num_envs: int = 2048
+    """Environments stepped in parallel (per seed)."""
+    num_seeds: int = 1
+    """Independent seeds, vmapped in one compiled program."""
+    seed: int = 0
+    """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i]."""
+    total_env_steps: int = 20_000_000
+    """Environment steps per seed, including the random-action prefill."""
+    episode_length: int = envs.EPISODE_LENGTH
+    """Time limit (steps); reaching it truncates, it does not terminate."""
+    unroll_length: int = 1
+    """Env steps per env collected in each iteration."""
+    grad_updates_per_iteration: int = 8
+    """SAC gradient steps per iteration (one sampled batch each)."""
+    batch_size: int = 512
+    """Transitions per gradient step."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (transitions per seed)."""
+    min_replay_size: int = 8192
+    """Transitions collected with uniform random actions before training."""
+    num_evals: int = 20
+    """Evaluations (and host visits: progress, metrics, checkpoint) over the run."""
+    num_eval_envs: int = 128
+    """Episodes per evaluation (deterministic policy)."""
+    sac: SACConfig = dataclasses.field(default_factory=SACConfig)
+    """SAC hyperparameters."""
+
+    def __post_init__(self):
+        validate(self)
+
+    # --- derived sizes (no second source of truth) ---
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def prefill_iterations(self) -> int:
+        return math.ceil(self.min_replay_size / self.steps_per_iteration)
+
+    @property
+    def num_iterations(self) -> int:
+        left = self.total_env_steps - self.prefill_iterations * self.steps_per_iteration
+        return max(1, math.ceil(left / self.steps_per_iteration))
+
+    @property
+    def iterations_per_chunk(self) -> int:
+        return max(1, math.ceil(self.num_iterations / self.num_evals))
+
+    @property
+    def num_chunks(self) -> int:
+        return math.ceil(self.num_iterations / self.iterations_per_chunk)
+
+    @property
+    def env_steps_per_chunk(self) -> int:
+        return self.iterations_per_chunk * self.steps_per_iteration
+
+
+def _require(ok: bool, field: str, message: str):
+    if not ok:
+        raise ConfigError(field, message)
+
+
+def validate(c: Config) -> None:
+    """Raises `ConfigError` naming the first invalid field and its allowed range."""
+    _require(c.env in envs.TASKS, "env", f"unknown env {c.env!r}; known envs: {', '.join(envs.TASKS)}")
+    _require(c.phase in envs.PHASES, "phase", f"must be one of {', '.join(envs.PHASES)}, got {c.phase!r}")
+    for name in ("num_envs", "num_seeds", "total_env_steps", "episode_length", "unroll_length",
+                 "grad_updates_per_iteration", "batch_size", "buffer_size", "num_evals",
+                 "num_eval_envs"):
+        v = getattr(c, name)
+        _require(isinstance(v, int) and v >= 1, name, f"must be an integer >= 1, got {v!r}")
+    _require(c.min_replay_size >= 0, "min_replay_size", f"must be >= 0, got {c.min_replay_size}")
+    _require(c.batch_size <= c.buffer_size, "batch_size",
+             f"must be <= buffer_size ({c.buffer_size}), got {c.batch_size}")
+    _require(c.steps_per_iteration <= c.buffer_size, "buffer_size",
+             f"must hold one iteration's transitions (num_envs * unroll_length = "
+             f"{c.steps_per_iteration}), got {c.buffer_size}")
+    _require(c.min_replay_size <= c.buffer_size, "min_replay_size",
+             f"must be <= buffer_size ({c.buffer_size}), got {c.min_replay_size}")
+    n_dev = jax.local_device_count()
+    _require(c.num_envs % n_dev == 0, "num_envs",
+             f"must be a multiple of the {n_dev} local devices, got {c.num_envs}")
+    s = c.sac
+    for name in ("learning_rate", "alpha_learning_rate", "init_alpha"):
+        v = getattr(s, name)
+        _require(v > 0 and math.isfinite(v), f"sac.{name}", f"must be finite and > 0, got {v}")
+    _require(0.0 < s.discount <= 1.0, "sac.discount", f"must be in (0, 1], got {s.discount}")
+    _require(0.0 < s.tau <= 1.0, "sac.tau", f"must be in (0, 1], got {s.tau}")
+    _require(s.reward_scaling > 0, "sac.reward_scaling", f"must be > 0, got {s.reward_scaling}")
+    _require(s.log_std_min < s.log_std_max, "sac.log_std_min",
+             f"must be < log_std_max ({s.log_std_max}), got {s.log_std_min}")
+    for name in ("policy_hidden", "critic_hidden"):
+        v = getattr(s, name)
+        _require(len(v) >= 1 and all(isinstance(h, int) and h >= 1 for h in v), f"sac.{name}",
+                 f"must be one or more positive widths, got {v!r}")
+
+
+def detect_size() -> Size:
+    """"full" on a GPU or TPU, "demo" on a CPU."""
+    return "full" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "demo"
+
+
+# Full-size settings per task (GPU). Chosen for MJX's throughput: many envs, several gradient
+# steps per iteration on large batches.
+_FULL = {
+    "ant": dict(num_envs=2048, total_env_steps=50_000_000, batch_size=4096,
+                grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
+    "halfcheetah": dict(num_envs=2048, total_env_steps=30_000_000, batch_size=4096,
+                        grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
+    "hopper": dict(num_envs=2048, total_env_steps=30_000_000, batch_size=4096,
+                   grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
+    "walker2d": dict(num_envs=2048, total_env_steps=30_000_000, batch_size=4096,
+                     grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
+}
+
+# A demonstration that ends in minutes on a laptop CPU: few envs, tiny networks.
+_DEMO = dict(num_envs=16, total_env_steps=16_000, batch_size=256, grad_updates_per_iteration=2,
+             buffer_size=20_000, min_replay_size=1024, num_evals=4, num_eval_envs=4,
+             episode_length=200)
+_DEMO_SAC = dict(policy_hidden=(64, 64), critic_hidden=(64, 64))
+
+
+def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str = "train",
+           **overrides) -> Config:
+    """The preset config of `env` at `size`, with `overrides` applied (SAC fields under sac=)."""
+    if env not in envs.TASKS:
+        raise ConfigError("env", f"unknown env {env!r}; known envs: {', '.join(envs.TASKS)}")
+    if size == "auto":
+        size = detect_size()
+    if size not in ("full", "demo"):
+        raise ConfigError("size", f"must be auto, full or demo, got {size!r}")
+    fields = dict(_FULL[env]) if size == "full" else dict(_DEMO)
+    sac_fields = {} if size == "full" else dict(_DEMO_SAC)
+    sac = overrides.pop("sac", None)
+    fields.update(overrides)
+    return Config(env=env, phase=phase, sac=sac or SACConfig(**sac_fields), **fields)

@@ -1,0 +1,350 @@
+"""Recovery environments: Brax/MJX locomotion tasks with a training distribution.
+
+`make(name, phase)` builds one of `TASKS` in one of two phases (DESIGN.md, "Environments"):
+
+- ``phase="train"``: the normal task; the episode terminates as soon as the agent leaves the
+  training distribution (`is_ood`), e.g. when the Ant flips over.
+- ``phase="recover"``: reset spawns the agent out of distribution (flipped / lying down); the
+  reward is 0 in OOD states (the paper's scoring) while the task reward is kept in
+  ``state.metrics["true_reward"]``; an OOD state ends the episode only once the agent has
+  returned to the training distribution earlier in that episode.
+
+Both phases use the project's own model files (``srlar_jax/assets``), derived from Brax's with
+every body geom colliding with the floor, so a flipped body rests on the floor instead of
+falling through it.
+
+The env does *not* reset itself: `step` reports ``info["termination"]`` and
+``info["truncation"]`` (the time limit) separately and ``done`` = either; the trainer resets
+finished envs after it has stored the true next observation.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax import base
+from brax.envs.base import PipelineEnv, State
+from brax.io import mjcf
+
+ASSETS = pathlib.Path(__file__).parent / "assets"
+TASKS = ("ant", "halfcheetah", "hopper", "walker2d")
+PHASES = ("train", "recover")
+EPISODE_LENGTH = 1000
+
+
+class UnknownEnvError(ValueError):
+    """Raised for an env name or phase that `make` does not know."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry helpers (used for spawn poses and by the physics tests).
+
+
+def lowest_point(geom_xpos, geom_xmat, geom_type, geom_size, floor_mask):
+    """Height of the lowest point of all non-floor geoms (spheres and capsules).
+
+    Works on NumPy (a CPU `mujoco.MjData`) and on JAX arrays (an MJX state), unbatched.
+    `geom_xmat` is (ngeom, 3, 3) or (ngeom, 9); a capsule's axis is its frame's z column.
+    """
+    xp = jnp if isinstance(geom_xpos, jax.Array) else np
+    xmat = geom_xmat.reshape(geom_xmat.shape[:-2] + (-1,)) if geom_xmat.ndim == 3 else geom_xmat
+    axis_z = xmat[..., 8]  # z component of the geom's local z axis
+    radius = geom_size[:, 0]
+    half = xp.where(geom_type == int(mujoco.mjtGeom.mjGEOM_CAPSULE), geom_size[:, 1], 0.0)
+    low = geom_xpos[..., 2] - xp.abs(axis_z) * half - radius
+    return xp.min(xp.where(floor_mask, xp.inf, low))
+
+
+def _check_supported_geoms(model: mujoco.MjModel) -> np.ndarray:
+    floor = model.geom_type == int(mujoco.mjtGeom.mjGEOM_PLANE)
+    allowed = {int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    for g in np.flatnonzero(~floor):
+        if int(model.geom_type[g]) not in allowed:
+            raise NotImplementedError(f"geom {g} of type {model.geom_type[g]}: only spheres "
+                                      "and capsules are handled by lowest_point")
+    return floor
+
+
+def _rest_on_floor(model: mujoco.MjModel, qpos: np.ndarray, z_index: int,
+                   clearance: float = 1e-3) -> np.ndarray:
+    """Shifts the root height `qpos[z_index]` so the lowest body point sits `clearance` above
+    the floor: a spawn pose that neither interpenetrates the floor nor drops onto it."""
+    floor = _check_supported_geoms(model)
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    low = lowest_point(data.geom_xpos, data.geom_xmat, model.geom_type, model.geom_size, floor)
+    qpos = qpos.copy()
+    qpos[z_index] += clearance - low
+    return qpos
+
+
+def _quat_up_z(quat):
+    """z component of the body's z axis (the R[2, 2] entry) for a (w, x, y, z) quaternion."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    return (w * w - x * x - y * y + z * z) / (w * w + x * x + y * y + z * z)
+
+
+def _wrap_angle(a):
+    return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+# ---------------------------------------------------------------------------------------------
+# The env.
+
+
+class RecoveryEnv(PipelineEnv):
+    """A locomotion task with an OOD predicate, a training phase and a recovery phase.
+
+    Subclasses define the model file, the task reward, the observation, the predicate of the
+    training distribution and the two reset distributions.
+    """
+
+    xml: str
+    n_frames: int = 5
+    z_index: int = 1  # qpos index of the root height (used to rest spawn poses on the floor)
+    mjx_opt: dict = {}
+
+    def __init__(self, phase: str = "train", episode_length: int = EPISODE_LENGTH):
+        if phase not in PHASES:
+            raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        path = ASSETS / self.xml
+        self.mj_model = mujoco.MjModel.from_xml_path(str(path))
+        sys = mjcf.load_model(self.mj_model)
+        if self.mjx_opt:
+            sys = sys.tree_replace({f"opt.{k}": v for k, v in self.mjx_opt.items()})
+        super().__init__(sys=sys, backend="mjx", n_frames=self.n_frames)
+        self.phase = phase
+        self.episode_length = int(episode_length)
+        self._floor = _check_supported_geoms(self.mj_model)
+        self._init_q = np.asarray(self.mj_model.qpos0 if self.init_qpos() is None
+                                  else self.init_qpos(), dtype=np.float64)
+        self._spawn_q = jnp.asarray(
+            _rest_on_floor(self.mj_model, self.recovery_qpos(), self.z_index), jnp.float32)
+
+    # --- task definition (overridden per task) ---
+    def init_qpos(self) -> np.ndarray | None:
+        return None
+
+    def recovery_qpos(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def normal_reset(self, rng) -> tuple[jax.Array, jax.Array]:
+        raise NotImplementedError
+
+    def recovery_reset(self, rng) -> tuple[jax.Array, jax.Array]:
+        return self._spawn_q, jnp.zeros(self.sys.qd_size())
+
+    def is_ood(self, ps: base.State) -> jax.Array:
+        """True where the state lies outside the training distribution."""
+        raise NotImplementedError
+
+    def task_reward(self, ps0: base.State, ps: base.State, action) -> tuple[jax.Array, jax.Array]:
+        """(reward, forward velocity) of the normal task for one transition."""
+        raise NotImplementedError
+
+    def observe(self, ps: base.State) -> jax.Array:
+        raise NotImplementedError
+
+    # --- shared machinery ---
+    def forward_velocity(self, ps0, ps):
+        return (ps.x.pos[0, 0] - ps0.x.pos[0, 0]) / self.dt
+
+    def lowest_point(self, ps: base.State) -> jax.Array:
+        """Height of the lowest body point above the floor (negative: below it)."""
+        return lowest_point(ps.geom_xpos, ps.geom_xmat, jnp.asarray(self.mj_model.geom_type),
+                            jnp.asarray(self.mj_model.geom_size), jnp.asarray(self._floor))
+
+    def reset(self, rng: jax.Array) -> State:
+        q, qd = (self.normal_reset if self.phase == "train" else self.recovery_reset)(rng)
+        ps = self.pipeline_init(q, qd)
+        ood = self.is_ood(ps).astype(jnp.float32)
+        zero = jnp.zeros(())
+        info = {"steps": zero, "truncation": zero, "termination": zero, "returned": 1.0 - ood}
+        metrics = {"true_reward": zero, "ood": ood, "forward_velocity": zero}
+        return State(ps, self.observe(ps), zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ps0 = state.pipeline_state
+        ps = self.pipeline_step(ps0, action)
+        true_reward, velocity = self.task_reward(ps0, ps, action)
+        finite = jnp.all(jnp.isfinite(ps.q)) & jnp.all(jnp.isfinite(ps.qd))
+        ood = self.is_ood(ps) | ~finite
+        returned_before = state.info["returned"] > 0
+        if self.phase == "train":
+            terminated, reward = ood, true_reward
+        else:
+            terminated = (ood & returned_before) | ~finite
+            reward = jnp.where(ood, 0.0, true_reward)
+        steps = state.info["steps"] + 1
+        truncated = (steps >= self.episode_length) & ~terminated
+        f32 = lambda x: x.astype(jnp.float32)
+        info = {**state.info, "steps": steps, "truncation": f32(truncated),
+                "termination": f32(terminated), "returned": f32(returned_before | ~ood)}
+        metrics = {**state.metrics, "true_reward": jnp.nan_to_num(true_reward),
+                   "ood": f32(ood), "forward_velocity": jnp.nan_to_num(velocity)}
+        return state.replace(pipeline_state=ps, obs=jnp.nan_to_num(self.observe(ps)),
+                             reward=jnp.nan_to_num(reward), done=f32(terminated | truncated),
+                             metrics=metrics, info=info)
+
+
+def _uniform(rng, shape, scale):
+    return jax.random.uniform(rng, shape, minval=-scale, maxval=scale)
+
+
+class Ant(RecoveryEnv):
+    """Ant: reward = forward velocity + 1 - 0.5 |a|^2. OOD: torso z outside [0.2, 1.5] or the
+    torso's z axis below the horizon (flipped). Recovery spawn: rolled 180 degrees, resting on
+    its back (torso sphere on the floor, legs up), no noise (sero-baseline-facts.md)."""
+
+    xml = "ant.xml"
+    n_frames = 5
+    z_index = 2
+    # Brax's MJX settings for Ant.
+    mjx_opt = {"solver": mujoco.mjtSolver.mjSOL_NEWTON,
+               "disableflags": mujoco.mjtDisableBit.mjDSBL_EULERDAMP,
+               "iterations": 1, "ls_iterations": 4}
+    healthy_z = (0.2, 1.5)
+    ctrl_cost = 0.5
+    reset_noise = 0.1
+
+    def init_qpos(self):
+        # Brax's Ant init pose (custom numeric init_qpos in its model): standing, legs bent.
+        return np.array([0, 0, 0.55, 1, 0, 0, 0, 0, 1, 0, -1, 0, -1, 0, 1], np.float64)
+
+    def recovery_qpos(self):
+        q = self._init_q.copy()
+        q[3:7] = [0.0, 1.0, 0.0, 0.0]  # 180-degree roll about x
+        return q
+
+    def normal_reset(self, rng):
+        r1, r2 = jax.random.split(rng)
+        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
+        qd = self.reset_noise * jax.random.normal(r2, (self.sys.qd_size(),))
+        return q, qd
+
+    def is_ood(self, ps):
+        z = ps.x.pos[0, 2]
+        flipped = _quat_up_z(ps.q[3:7]) < 0.0
+        return (z < self.healthy_z[0]) | (z > self.healthy_z[1]) | flipped
+
+    def task_reward(self, ps0, ps, action):
+        v = self.forward_velocity(ps0, ps)
+        return v + 1.0 - self.ctrl_cost * jnp.sum(action**2), v
+
+    def observe(self, ps):
+        return jnp.concatenate([ps.q[2:], ps.qd])
+
+
+class HalfCheetah(RecoveryEnv):
+    """HalfCheetah: reward = forward velocity - 0.1 |a|^2. OOD: the wrapped root pitch beyond
+    +-pi/2. Recovery spawn: flipped (rooty -165 degrees), lowered onto the floor, velocity
+    noise 0.1."""
+
+    xml = "half_cheetah.xml"
+    n_frames = 5
+    z_index = 1
+    ctrl_cost = 0.1
+    reset_noise = 0.1
+
+    def recovery_qpos(self):
+        q = self._init_q.copy()
+        q[2] = np.deg2rad(-165.0)
+        q[1] = -0.5
+        return q
+
+    def normal_reset(self, rng):
+        r1, r2 = jax.random.split(rng)
+        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
+        qd = self.reset_noise * jax.random.normal(r2, (self.sys.qd_size(),))
+        return q, qd
+
+    def recovery_reset(self, rng):
+        return self._spawn_q, self.reset_noise * jax.random.normal(rng, (self.sys.qd_size(),))
+
+    def is_ood(self, ps):
+        return jnp.abs(_wrap_angle(ps.q[2])) > jnp.pi / 2
+
+    def task_reward(self, ps0, ps, action):
+        v = self.forward_velocity(ps0, ps)
+        return v - self.ctrl_cost * jnp.sum(action**2), v
+
+    def observe(self, ps):
+        return jnp.concatenate([ps.q[1:], ps.qd])
+
+
+class _Planar(RecoveryEnv):
+    """Hopper and Walker2d: reward = forward velocity + 1 - 1e-3 |a|^2; observation = root
+    height, joint angles, clipped velocities (as Brax's)."""
+
+    n_frames = 4
+    z_index = 1
+    ctrl_cost = 1e-3
+    reset_noise = 5e-3
+    spawn: tuple  # SeRO's qpos, on gym's model where rootz has ref=1.25 (qpos[1] = height)
+
+    def recovery_qpos(self):
+        q = np.array(self.spawn, np.float64)
+        q[1] -= 1.25  # our model's rootz has no ref: qpos[1] is the offset from 1.25
+        return q
+
+    def normal_reset(self, rng):
+        r1, r2 = jax.random.split(rng)
+        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
+        qd = _uniform(r2, (self.sys.qd_size(),), self.reset_noise)
+        return q, qd
+
+    def task_reward(self, ps0, ps, action):
+        v = self.forward_velocity(ps0, ps)
+        return v + 1.0 - self.ctrl_cost * jnp.sum(action**2), v
+
+    def observe(self, ps):
+        pos = ps.q.at[1].set(ps.x.pos[0, 2])[1:]
+        return jnp.concatenate([pos, jnp.clip(ps.qd, -10, 10)])
+
+
+class Hopper(_Planar):
+    """OOD: the standard rule broken (height <= 0.7, |torso angle| >= 0.2 or |state| >= 100).
+    Recovery spawn: lying down, torso at about -100 degrees."""
+
+    xml = "hopper.xml"
+    spawn = (-1.273, 0.10, -1.745, 0.0, 0.0, 0.0)
+
+    def is_ood(self, ps):
+        z, angle = ps.x.pos[0, 2], ps.q[2]
+        state = jnp.concatenate([ps.q[2:], ps.qd])
+        healthy = (z > 0.7) & (jnp.abs(angle) < 0.2) & jnp.all(jnp.abs(state) < 100.0)
+        return ~healthy
+
+
+class Walker2d(_Planar):
+    """OOD: height outside (0.9, 2.0) or |torso angle| >= 0.3 (SeRO's stricter rule).
+    Recovery spawn: lying down, torso at about +90 degrees."""
+
+    xml = "walker2d.xml"
+    spawn = (-1.273, 0.10, 1.574, -0.122, 0.0, -0.785, -0.122, 0.0, -0.785)
+
+    def is_ood(self, ps):
+        z, angle = ps.x.pos[0, 2], ps.q[2]
+        healthy = (z > 0.9) & (z < 2.0) & (jnp.abs(angle) < 0.3)
+        return ~healthy
+
+
+_REGISTRY: dict[str, Callable[..., RecoveryEnv]] = {
+    "ant": Ant, "halfcheetah": HalfCheetah, "hopper": Hopper, "walker2d": Walker2d}
+
+
+@functools.lru_cache(maxsize=None)
+def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH) -> RecoveryEnv:
+    """Builds task `name` (one of `TASKS`) in `phase` ("train" or "recover")."""
+    if name not in _REGISTRY:
+        raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(TASKS)}")
+    return _REGISTRY[name](phase=phase, episode_length=episode_length)

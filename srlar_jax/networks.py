@@ -1,0 +1,120 @@
+"""Networks (flax) and the tanh-squashed Gaussian policy distribution.
+
+- `Actor`: MLP -> (mean, log_std) of a diagonal Gaussian; actions are tanh of a sample.
+- `TwinCritic`: two independent Q MLPs evaluated in one vmapped module; output (..., 2).
+- `RunningStats`: running mean / variance of observations (Welford, merged per batch).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+LOG_2 = 0.6931471805599453
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Actor(nn.Module):
+    """Gaussian policy head: returns (mean, log_std), log_std clipped to [min, max]."""
+
+    action_size: int
+    hidden: Sequence[int] = (256, 256)
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs):
+        out = MLP(self.hidden, 2 * self.action_size)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+class TwinCritic(nn.Module):
+    """Q(s, a) of two independently initialised MLPs; output shape (..., 2)."""
+
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        q = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
+                    in_axes=None, out_axes=-1, axis_size=2)(self.hidden, 1)(x)
+        return q[..., 0, :]
+
+
+# --- tanh-squashed diagonal Gaussian ---------------------------------------------------------
+
+
+def gaussian_log_prob(u, mean, log_std):
+    """log N(u; mean, exp(log_std)^2), summed over the last axis."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
+
+
+def tanh_log_det_jacobian(u):
+    """sum log(1 - tanh(u)^2), computed stably as 2 (log 2 - u - softplus(-2u))."""
+    return jnp.sum(2.0 * (LOG_2 - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def sample_tanh_gaussian(key, mean, log_std):
+    """(action, log_prob) of a = tanh(u), u ~ N(mean, std^2), by the change of variables."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return jnp.tanh(u), gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+
+
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q):
+    """KL(N_p || N_q) of diagonal Gaussians, summed over the last axis. Equal to the KL of the
+    tanh-squashed distributions, since tanh is a bijection."""
+    var_ratio = jnp.exp(2.0 * (log_std_p - log_std_q))
+    mahal = ((mean_p - mean_q) * jnp.exp(-log_std_q)) ** 2
+    return jnp.sum(0.5 * (var_ratio + mahal - 1.0) - (log_std_p - log_std_q), axis=-1)
+
+
+# --- observation normalisation ---------------------------------------------------------------
+
+
+@struct.dataclass
+class RunningStats:
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array  # sum of squared deviations
+
+    @classmethod
+    def init(cls, size: int) -> "RunningStats":
+        return cls(jnp.zeros(()), jnp.zeros(size), jnp.zeros(size))
+
+    def update(self, x: jax.Array) -> "RunningStats":
+        """Merges a batch `x` (..., size) into the statistics (Chan et al.'s parallel rule)."""
+        x = x.reshape(-1, x.shape[-1])
+        n = jnp.asarray(x.shape[0], jnp.float32)
+        b_mean = jnp.mean(x, axis=0)
+        b_m2 = jnp.sum((x - b_mean) ** 2, axis=0)
+        count = self.count + n
+        delta = b_mean - self.mean
+        mean = self.mean + delta * n / count
+        m2 = self.m2 + b_m2 + delta**2 * self.count * n / count
+        return RunningStats(count, mean, m2)
+
+    @property
+    def std(self) -> jax.Array:
+        var = self.m2 / jnp.maximum(self.count, 1.0)
+        return jnp.clip(jnp.sqrt(var), 1e-6, 1e6)
+
+    def normalize(self, x: jax.Array) -> jax.Array:
+        """(x - mean) / std; the identity until statistics exist."""
+        has = self.count > 0
+        return jnp.where(has, (x - self.mean) / self.std, x)

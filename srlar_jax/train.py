@@ -1,0 +1,263 @@
+"""The trainer: the whole run as compiled JAX, over vmapped envs and vmapped seeds.
+
+    train = make_train(config)          # pure function of a PRNG key
+    run_state, metrics = jax.jit(train)(key)
+    jax.jit(jax.vmap(train))(keys)      # several seeds in one program
+
+One *iteration* steps every env `unroll_length` times with the current policy, writes the
+transitions into the device replay buffer, samples `grad_updates_per_iteration` batches at
+once and scans the SAC update over them. A *chunk* is `iterations_per_chunk` iterations
+(a `lax.scan`) followed by an evaluation; the host sees the run only between chunks (progress,
+metrics CSV, checkpoints). `make_trainer` exposes `init` and `run_chunk` for that loop; the CLI
+is `python -m srlar_jax.train` (see `main`).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+from flax import struct
+
+from srlar_jax import envs
+from srlar_jax.config import Config
+from srlar_jax.replay import BufferState, ReplayBuffer, Transition
+from srlar_jax.sac import SAC, SACState, make_sac
+
+# Python-side trace counts of the compiled functions: a test checks that a chunk is traced
+# once, i.e. nothing recompiles after the first chunk.
+TRACE_COUNTS: collections.Counter = collections.Counter()
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Running sums of the current episode, per env."""
+
+    ret: jax.Array  # return with the phase's reward (OOD-zeroed in recovery)
+    true_ret: jax.Array  # return with the task reward
+    length: jax.Array
+
+    @classmethod
+    def zeros(cls, n):
+        z = jnp.zeros(n)
+        return cls(z, z, z)
+
+
+@struct.dataclass
+class RunState:
+    """Everything one seed's run carries between chunks."""
+
+    sac: SACState
+    buffer: BufferState
+    env_state: State  # batched over num_envs
+    episodes: EpisodeStats
+    env_steps: jax.Array  # int32: env steps taken so far (prefill included)
+    key: jax.Array
+
+
+class Trainer(NamedTuple):
+    config: Config
+    env: envs.RecoveryEnv
+    sac: SAC
+    buffer: ReplayBuffer
+    init: Callable[[jax.Array], RunState]  # one seed
+    run_chunk: Callable[[RunState], tuple[RunState, dict]]  # one seed
+    evaluate: Callable[[SACState, jax.Array], dict]
+
+
+def _flatten_time(x):
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def make_trainer(config: Config) -> Trainer:
+    """Builds the pure per-seed functions of a run of `config`."""
+    env = envs.make(config.env, config.phase, config.episode_length)
+    obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    sac = make_sac(obs_size, env.action_size, config.sac)
+    buffer = ReplayBuffer(config.buffer_size)
+    n_envs = config.num_envs
+    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def example_transition():
+        z = jnp.zeros(())
+        return Transition(jnp.zeros(obs_size), jnp.zeros(env.action_size), z,
+                          jnp.zeros(obs_size), z, z, z, z)
+
+    def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
+        """Steps all envs, records transitions with the true next obs, resets finished envs to
+        their start state and returns the finished episodes' sums."""
+        nstate = v_step(env_state, action)
+        tr = Transition(
+            obs=env_state.obs, action=action, reward=nstate.reward, next_obs=nstate.obs,
+            termination=nstate.info["termination"], truncation=nstate.info["truncation"],
+            ood=nstate.metrics["ood"], return_to_go=jnp.zeros_like(nstate.reward))
+        ep = EpisodeStats(episodes.ret + nstate.reward,
+                          episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
+        done = nstate.done > 0
+        finished = {"episodes": done.sum(), "return": jnp.sum(ep.ret * done),
+                    "true_return": jnp.sum(ep.true_ret * done),
+                    "length": jnp.sum(ep.length * done),
+                    "returned": jnp.sum(nstate.info["returned"] * done)}
+        pick = lambda s, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), s, n)
+        nstate = jax.tree.map(pick, start, nstate)
+        ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
+        return nstate, ep, tr, finished
+
+    def collect(sac_state, env_state, episodes, start, key, random_actions: bool):
+        def one(carry, k):
+            env_state, episodes = carry
+            if random_actions:
+                action = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
+            else:
+                action = sac.policy(sac_state.policy_params, sac_state.normalizer,
+                                    env_state.obs, k)
+            env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
+            return (env_state, episodes), (tr, fin)
+
+        keys = jax.random.split(key, config.unroll_length)
+        (env_state, episodes), (trs, fins) = jax.lax.scan(one, (env_state, episodes), keys)
+        return env_state, episodes, jax.tree.map(_flatten_time, trs), jax.tree.map(jnp.sum, fins)
+
+    def store(sac_state, buf, trs):
+        if config.sac.normalize_observations:
+            sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
+        return sac_state, buffer.add(buf, trs)
+
+    def init(key) -> RunState:
+        """Fresh networks and envs, and a buffer prefilled with random-action transitions."""
+        k_sac, k_env, k_pre, key = jax.random.split(key, 4)
+        sac_state = sac.init(k_sac)
+        start = v_reset(jax.random.split(k_env, n_envs))
+        buf = buffer.init(example_transition())
+
+        def prefill(carry, k):
+            sac_state, buf, env_state, episodes = carry
+            k_c, _ = jax.random.split(k)
+            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k_c,
+                                                  random_actions=True)
+            sac_state, buf = store(sac_state, buf, trs)
+            return (sac_state, buf, env_state, episodes), None
+
+        carry = (sac_state, buf, start, EpisodeStats.zeros(n_envs))
+        n_pre = config.prefill_iterations
+        if n_pre:
+            carry, _ = jax.lax.scan(prefill, carry, jax.random.split(k_pre, n_pre))
+        sac_state, buf, env_state, _ = carry
+        steps = jnp.asarray(n_pre * config.steps_per_iteration, jnp.int32)
+        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key)
+
+    def evaluate(sac_state: SACState, key) -> dict:
+        """Deterministic-policy episodes from fresh resets; recovery figures included."""
+        n = config.num_eval_envs
+        state = jax.vmap(env.reset)(jax.random.split(key, n))
+        zero = jnp.zeros(n)
+        init = dict(alive=jnp.ones(n, bool), ret=zero, true_ret=zero, length=zero, vel=zero,
+                    returned=state.info["returned"] > 0, steps_to_return=zero)
+
+        def one(carry, _):
+            state, acc = carry
+            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs,
+                                deterministic=True)
+            nstate = jax.vmap(env.step)(state, action)
+            alive = acc["alive"]
+            now_returned = nstate.info["returned"] > 0
+            first_return = alive & now_returned & ~acc["returned"]
+            acc = dict(
+                alive=alive & (nstate.done == 0),
+                ret=acc["ret"] + alive * nstate.reward,
+                true_ret=acc["true_ret"] + alive * nstate.metrics["true_reward"],
+                length=acc["length"] + alive,
+                vel=acc["vel"] + alive * nstate.metrics["forward_velocity"],
+                returned=acc["returned"] | (alive & now_returned),
+                steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
+            )
+            return (nstate, acc), None
+
+        (_, acc), _ = jax.lax.scan(one, (state, init), None, length=config.episode_length)
+        returned = acc["returned"].astype(jnp.float32)
+        return {
+            "eval/return": jnp.mean(acc["ret"]),
+            "eval/return_std": jnp.std(acc["ret"]),
+            "eval/true_return": jnp.mean(acc["true_ret"]),
+            "eval/episode_length": jnp.mean(acc["length"]),
+            "eval/forward_velocity": jnp.mean(acc["vel"] / jnp.maximum(acc["length"], 1)),
+            "eval/returned_fraction": jnp.mean(returned),
+            "eval/steps_to_return": jnp.sum(acc["steps_to_return"] * returned)
+            / jnp.maximum(jnp.sum(returned), 1.0),
+        }
+
+    def iteration(carry, _):
+        rs, start = carry
+        key, k_col, k_sample, k_upd = jax.random.split(rs.key, 4)
+        env_state, episodes, trs, fin = collect(rs.sac, rs.env_state, rs.episodes, start, k_col,
+                                                random_actions=False)
+        sac_state, buf = store(rs.sac, rs.buffer, trs)
+        g, b = config.grad_updates_per_iteration, config.batch_size
+        batches = jax.tree.map(lambda x: x.reshape((g, b) + x.shape[1:]),
+                               buffer.sample(buf, k_sample, g * b))
+        sac_state, sac_metrics = jax.lax.scan(
+            lambda s, xs: sac.update(s, *xs), sac_state, (batches, jax.random.split(k_upd, g)))
+        rs = RunState(sac_state, buf, env_state, episodes,
+                      rs.env_steps + config.steps_per_iteration, key)
+        return (rs, start), (jax.tree.map(jnp.mean, sac_metrics), fin)
+
+    def run_chunk(rs: RunState) -> tuple[RunState, dict]:
+        """`iterations_per_chunk` iterations then one evaluation; returns flat scalar metrics."""
+        TRACE_COUNTS["run_chunk"] += 1
+        key, k_start, k_eval = jax.random.split(rs.key, 3)
+        # Finished envs restart from these states; drawn anew each chunk for diversity.
+        start = v_reset(jax.random.split(k_start, n_envs))
+        (rs, _), (sac_m, fin) = jax.lax.scan(iteration, (rs.replace(key=key), start), None,
+                                             length=config.iterations_per_chunk)
+        fin = jax.tree.map(jnp.sum, fin)
+        n_ep = jnp.maximum(fin["episodes"], 1)
+        metrics = {f"sac/{k}": jnp.mean(v) for k, v in sac_m.items()}
+        metrics.update({
+            "env_steps": rs.env_steps,
+            "train/episodes": fin["episodes"],
+            "train/return": fin["return"] / n_ep,
+            "train/true_return": fin["true_return"] / n_ep,
+            "train/episode_length": fin["length"] / n_ep,
+            "train/returned_fraction": fin["returned"] / n_ep,
+        })
+        metrics.update(evaluate(rs.sac, k_eval))
+        return rs, metrics
+
+    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate)
+
+
+def make_train(config: Config) -> Callable[[jax.Array], tuple[RunState, dict]]:
+    """A pure `train(key) -> (final RunState, metrics stacked over chunks)` for one seed."""
+    trainer = make_trainer(config)
+
+    def train(key):
+        rs = trainer.init(key)
+        return jax.lax.scan(lambda rs, _: trainer.run_chunk(rs), rs, None,
+                            length=config.num_chunks)
+
+    return train
+
+
+def seed_keys(config: Config) -> jax.Array:
+    return jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+
+
+def compiled_seed_functions(trainer: Trainer):
+    """init and run_chunk vmapped over seeds and jitted; the run state is donated."""
+    init = jax.jit(jax.vmap(trainer.init))
+    chunk = jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0)
+    return init, chunk
+
+
+def main(argv=None):  # pragma: no cover - thin wrapper, tested through a subprocess
+    from srlar_jax import cli
+    return cli.main(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,35 @@
+"""Checkpoints: round trip, refusal of a checkpoint that does not fit, atomic JSON."""
+
+import jax
+import numpy as np
+import pytest
+
+from srlar_jax import checkpoint
+from srlar_jax.sac import SACConfig, make_sac
+
+
+def test_round_trip_and_shape_mismatch(tmp_path):
+    sac = make_sac(5, 2, SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
+    state = sac.init(jax.random.PRNGKey(0))
+    checkpoint.save_pytree(tmp_path / "ck", state)
+    back = checkpoint.restore_pytree(tmp_path / "ck", state)
+    jax.tree.map(np.testing.assert_array_equal, back, state)
+    with pytest.raises(checkpoint.CheckpointError, match="already exists"):
+        checkpoint.save_pytree(tmp_path / "ck", state)
+
+    other = make_sac(5, 2, SACConfig(policy_hidden=(16,), critic_hidden=(8,)))
+    with pytest.raises(checkpoint.CheckpointError,
+                       match=r"checkpoint has shape \(5, 8\), config expects \(5, 16\)"):
+        checkpoint.restore_pytree(tmp_path / "ck", other.init(jax.random.PRNGKey(0)))
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.restore_pytree(tmp_path / "missing", state)
+
+
+def test_write_json_is_whole_or_absent(tmp_path):
+    checkpoint.write_json(tmp_path / "a.json", {"x": 1})
+    loop = {}
+    loop["self"] = loop
+    with pytest.raises(ValueError, match="Circular"):  # fails half-way through the dump
+        checkpoint.write_json(tmp_path / "a.json", {"x": 2, "loop": loop})
+    assert (tmp_path / "a.json").read_text().strip() == '{\n  "x": 1\n}'
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]

@@ -1,0 +1,142 @@
+"""SAC math and probe tasks with known values."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srlar_jax import networks
+from srlar_jax.replay import Transition
+from srlar_jax.sac import SACConfig, make_sac
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(50, 3)).astype(np.float32)
+    log_std = rng.uniform(-1.5, 0.5, size=(50, 3)).astype(np.float32)
+    a, logp = networks.sample_tanh_gaussian(jax.random.PRNGKey(0), jnp.asarray(mean),
+                                            jnp.asarray(log_std))
+    a = np.asarray(a, np.float64)
+    # Reference: density of a = tanh(u) is N(u) / |d tanh/du| with u = atanh(a), the
+    # derivative by central finite differences, in float64 NumPy.
+    u = np.arctanh(a)
+    std = np.exp(log_std.astype(np.float64))
+    log_n = -0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    h = 1e-6
+    dtanh = (np.tanh(u + h) - np.tanh(u - h)) / (2 * h)
+    ref = np.sum(log_n - np.log(dtanh), axis=-1)
+    np.testing.assert_allclose(np.asarray(logp), ref, rtol=2e-4, atol=2e-3)
+
+
+def test_gaussian_kl_matches_monte_carlo_and_is_zero_with_itself():
+    rng = np.random.default_rng(1)
+    mp, lp = rng.normal(size=4), rng.uniform(-1, 0.5, size=4)
+    mq, lq = rng.normal(size=4), rng.uniform(-1, 0.5, size=4)
+    kl = float(networks.gaussian_kl(mp, lp, mq, lq))
+    x = mp + np.exp(lp) * rng.normal(size=(400_000, 4))
+    logn = lambda x, m, l: np.sum(-0.5 * ((x - m) / np.exp(l)) ** 2 - l - 0.5 * np.log(2 * np.pi), -1)
+    mc = np.mean(logn(x, mp, lp) - logn(x, mq, lq))
+    assert abs(kl - mc) < 0.02 * max(1.0, kl)
+    assert abs(float(networks.gaussian_kl(mp, lp, mp, lp))) < 1e-6
+
+
+def test_running_stats_match_numpy():
+    rng = np.random.default_rng(2)
+    chunks = [rng.normal(3.0, 2.0, size=(n, 5)) for n in (1, 7, 100, 33)]
+    stats = networks.RunningStats.init(5)
+    for c in chunks:
+        stats = stats.update(jnp.asarray(c, jnp.float32))
+    allx = np.concatenate(chunks)
+    np.testing.assert_allclose(stats.mean, allx.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(stats.std, allx.std(0), rtol=1e-4)
+    z = stats.normalize(jnp.asarray(allx, jnp.float32))
+    np.testing.assert_allclose(np.mean(z, 0), 0, atol=1e-4)
+
+
+def _probe_batch(obs, next_obs, reward, termination, n=64, key=None):
+    """n copies of one transition; actions uniform in [-1, 1] so Q is learnt for every a."""
+    f = lambda v: jnp.full((n,) + np.shape(v), v, jnp.float32)
+    o = jnp.asarray(obs, jnp.float32)
+    action = (jnp.zeros((n, 1)) if key is None
+              else jax.random.uniform(key, (n, 1), minval=-1, maxval=1))
+    return Transition(obs=jnp.broadcast_to(o, (n,) + o.shape), action=action,
+                      reward=f(reward), next_obs=jnp.broadcast_to(jnp.asarray(next_obs, jnp.float32), (n,) + o.shape),
+                      termination=f(termination), truncation=f(0.0), ood=f(0.0),
+                      return_to_go=f(0.0))
+
+
+# Fixed, negligible temperature: the soft value equals the plain value, so the answers below
+# are exact.
+PROBE = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False, discount=0.9,
+                  tau=0.05, policy_hidden=(32,), critic_hidden=(32, 32),
+                  normalize_observations=False)
+
+
+def _train(sac, state, batch_fn, steps, key):
+    @jax.jit
+    def run(state, key):
+        def one(s, k):
+            k1, k2 = jax.random.split(k)
+            return sac.update(s, batch_fn(k1), k2)[0], None
+        return jax.lax.scan(one, state, jax.random.split(key, steps))[0]
+    return run(state, key)
+
+
+def test_probe_one_step_reward_one_gives_q_one():
+    sac = make_sac(1, 1, PROBE)
+    state = sac.init(jax.random.PRNGKey(0))
+    state = _train(sac, state, lambda k: _probe_batch([1.0], [0.0], 1.0, 1.0, key=k), 1500,
+                   jax.random.PRNGKey(1))
+    q = sac.critic.apply(state.q_params, jnp.ones((4, 1)), jax.random.uniform(
+        jax.random.PRNGKey(2), (4, 1), minval=-1, maxval=1))
+    np.testing.assert_allclose(q, 1.0, atol=0.05)
+
+
+def test_probe_two_step_chain_gives_discounted_value():
+    # s0 -(r=0)-> s1 -(r=1, terminal). Q(s1, .) = 1, Q(s0, .) = gamma * 1.
+    sac = make_sac(1, 1, PROBE)
+    state = sac.init(jax.random.PRNGKey(3))
+
+    def both(k):
+        k1, k2 = jax.random.split(k)
+        first = _probe_batch([0.0], [1.0], 0.0, 0.0, n=32, key=k1)
+        second = _probe_batch([1.0], [2.0], 1.0, 1.0, n=32, key=k2)
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, second)
+
+    state = _train(sac, state, both, 3000, jax.random.PRNGKey(4))
+    acts = jax.random.uniform(jax.random.PRNGKey(5), (8, 1), minval=-1, maxval=1)
+    q0 = sac.critic.apply(state.q_params, jnp.zeros((8, 1)), acts)
+    q1 = sac.critic.apply(state.q_params, jnp.ones((8, 1)), acts)
+    np.testing.assert_allclose(q1, 1.0, atol=0.05)
+    np.testing.assert_allclose(q0, PROBE.discount, atol=0.05)
+
+
+def test_probe_actor_finds_the_best_action():
+    # One step, reward = -(a - 0.5)^2: the deterministic policy must move to a = 0.5.
+    cfg = SACConfig(learning_rate=3e-3, init_alpha=1e-3, autotune_alpha=False, discount=0.9,
+                    tau=0.05, policy_hidden=(32,), critic_hidden=(32, 32),
+                    normalize_observations=False)
+    sac = make_sac(1, 1, cfg)
+    state = sac.init(jax.random.PRNGKey(6))
+
+    def batch_fn(k):
+        a = jax.random.uniform(k, (128, 1), minval=-1, maxval=1)
+        b = _probe_batch([1.0], [0.0], 0.0, 1.0, n=128)
+        return b.replace(action=a, reward=-((a[:, 0] - 0.5) ** 2))
+
+    state = _train(sac, state, batch_fn, 3000, jax.random.PRNGKey(7))
+    a = sac.policy(state.policy_params, state.normalizer, jnp.ones((1, 1)), deterministic=True)
+    np.testing.assert_allclose(a, 0.5, atol=0.1)
+
+
+def test_update_is_pure():
+    sac = make_sac(3, 2, SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
+    state = sac.init(jax.random.PRNGKey(0))
+    batch = Transition(*(jnp.ones((16,) + s) for s in [(3,), (2,), (), (3,), (), (), (), ()]))
+    s1, m1 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
+    s2, m2 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
+    jax.tree.map(np.testing.assert_array_equal, s1, s2)
+    assert int(s1.num_updates) == 1 and int(state.num_updates) == 0
+    assert set(m1) >= {"critic_loss", "actor_loss", "alpha", "entropy", "q_mean"}

@@ -1,0 +1,139 @@
+"""The trainer: determinism, seeds as a vmap, no recompiles, the CLI."""
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from srlar_jax import config as config_lib, train
+from srlar_jax.sac import SACConfig
+
+TINY = config_lib.Config(
+    env="hopper", phase="train", num_envs=4, num_seeds=2, total_env_steps=4 * 2 * 24 + 64,
+    episode_length=40, unroll_length=2, grad_updates_per_iteration=2, batch_size=32,
+    buffer_size=512, min_replay_size=64, num_evals=2, num_eval_envs=2,
+    sac=SACConfig(policy_hidden=(16,), critic_hidden=(16,)))
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Each seed run alone through init + chunks (one compile), twice, and all seeds through
+    the pure `make_train(config)` vmapped over keys (a second compile)."""
+    trainer = train.make_trainer(TINY)
+    init, chunk = jax.jit(trainer.init), jax.jit(trainer.run_chunk)
+    keys = train.seed_keys(TINY)
+    before = train.TRACE_COUNTS["run_chunk"]
+
+    def chunked(key):
+        rs, ms = init(key), []
+        for _ in range(TINY.num_chunks):
+            rs, m = chunk(rs)
+            ms.append(m)
+        return jax.device_get((rs, jax.tree.map(lambda *x: np.stack(x), *ms)))
+
+    singles = [chunked(k) for k in keys]
+    again = chunked(keys[0])
+    traces = train.TRACE_COUNTS["run_chunk"] - before
+    vmapped = jax.device_get(jax.jit(jax.vmap(train.make_train(TINY)))(keys))
+    return dict(singles=singles, again=again, vmapped=vmapped, traces=traces)
+
+
+def test_config_sizes_are_consistent():
+    assert TINY.num_chunks == 2 and TINY.iterations_per_chunk == 12
+    assert TINY.prefill_iterations * TINY.steps_per_iteration >= TINY.min_replay_size
+
+
+def test_chunk_is_traced_once(runs):
+    # Three runs of 2 chunks each called the jitted chunk 6 times: one trace, no recompiles.
+    assert runs["traces"] == 1
+
+
+def test_same_key_gives_identical_parameters(runs):
+    jax.tree.map(np.testing.assert_array_equal, runs["singles"][0], runs["again"])
+
+
+def test_vmapped_seeds_equal_single_runs(runs):
+    rs_v, m_v = runs["vmapped"]
+    for i, (rs, m) in enumerate(runs["singles"]):
+        mine = jax.tree.map(lambda x: x[i], rs_v.sac.policy_params)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
+                     mine, rs.sac.policy_params)
+        np.testing.assert_allclose(m_v["eval/return"][i], m["eval/return"], rtol=1e-3, atol=1e-3)
+        assert int(m_v["env_steps"][i][-1]) == int(m["env_steps"][-1])
+    # Different seeds really differ.
+    p0, p1 = (jax.tree.leaves(r[0].sac.policy_params)[0] for r in runs["singles"])
+    assert not np.allclose(p0, p1)
+
+
+def test_metrics_are_finite_and_counted(runs):
+    rs, m = runs["singles"][0]
+    assert int(m["env_steps"][-1]) == TINY.total_env_steps
+    assert int(rs.sac.num_updates) == TINY.num_chunks * TINY.iterations_per_chunk * 2
+    for k, v in m.items():
+        assert np.all(np.isfinite(v)), k
+    assert np.all(m["eval/episode_length"] >= 1)
+
+
+@pytest.mark.parametrize("field,value", [
+    ("batch_size", 100_000), ("num_envs", 0), ("episode_length", 0), ("env", "humanoid"),
+    ("min_replay_size", -1), ("total_env_steps", 0)])
+def test_invalid_config_names_the_field(field, value):
+    with pytest.raises(config_lib.ConfigError, match=f"'{field}'"):
+        dataclasses.replace(config_lib.preset("hopper", "demo"), **{field: value})
+
+
+@pytest.mark.parametrize("field,value", [("learning_rate", 0.0), ("learning_rate", -1e-3),
+                                         ("discount", 1.5), ("tau", 0.0)])
+def test_invalid_sac_config_names_the_field(field, value):
+    with pytest.raises(config_lib.ConfigError, match=f"'sac.{field}'"):
+        config_lib.preset("hopper", "demo", sac=SACConfig(**{field: value}))
+
+
+def test_presets_pick_size_from_devices():
+    assert config_lib.detect_size() == ("demo" if jax.default_backend() == "cpu" else "full")
+    demo = config_lib.preset("ant", "demo")
+    assert demo.num_envs < config_lib.preset("ant", "full").num_envs
+
+
+def _cli(*args, timeout=900):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", "srlar_jax.train", *args], capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+def test_cli_rejects_bad_input(tmp_path):
+    r = _cli("--env", "humanoid")
+    assert r.returncode != 0 and "known envs: ant, halfcheetah, hopper, walker2d" in r.stderr
+    r = _cli("--env", "hopper", "--batch-size", "0", "--run-dir", str(tmp_path / "x"))
+    assert r.returncode != 0 and "'batch_size'" in r.stderr
+    assert not (tmp_path / "x").exists()  # nothing written for a refused config
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("results")
+    r = _cli("--env", "hopper", "--size", "demo", "--run-dir", str(tmp_path / "full"))
+    assert r.returncode != 0 and "--overwrite" in r.stderr
+    assert (tmp_path / "full" / "keep.txt").read_text() == "results"
+
+
+def test_cli_tiny_run_writes_its_run_directory(tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--size", "demo", "--num-envs", "4", "--total-env-steps", "400",
+             "--min-replay-size", "64", "--num-evals", "2", "--episode-length", "30",
+             "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "size demo (chosen with --size)" in r.stdout
+    assert "[chunk 2/2]" in r.stdout and "steps/s" in r.stdout
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["config"]["env"] == "hopper" and cfg["config"]["num_envs"] == 4
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["chunk"]) for r in rows] == [1, 2]
+    assert "eval/return" in rows[0] and "env_steps" in rows[0]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps_per_seed"] >= 400
+    assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
+    assert not list(run.rglob("*.tmp"))
