@@ -95,3 +95,34 @@ def restore_pytree(path, target: Any) -> Any:
             return ckptr.restore(path, abstract)
         except Exception as e:
             raise CheckpointError(f"cannot restore checkpoint {path}: {e}") from e
+
+
+PRETRAINED = pathlib.Path(__file__).parent / "assets" / "pretrained"
+
+
+def pretrained_target(obs_size: int, action_size: int, sac_config) -> dict:
+    """The abstract tree of a pretrained checkpoint for networks of `sac_config`."""
+    from srlar_jax.sac import make_sac
+
+    state = jax.eval_shape(make_sac(obs_size, action_size, sac_config).init,
+                           jax.random.PRNGKey(0))
+    return {"policy_params": state.policy_params, "q_params": state.q_params,
+            "target_q_params": state.target_q_params, "log_alpha": state.log_alpha,
+            "normalizer": state.normalizer}
+
+
+def load_pretrained(env_name: str, obs_size: int, action_size: int, sac_config,
+                    root=PRETRAINED) -> tuple[dict, dict]:
+    """(networks, metadata) of the training-phase policy shipped for `env_name`.
+
+    Refuses a checkpoint whose shapes do not fit `sac_config` (e.g. other hidden widths)."""
+    path = pathlib.Path(root) / env_name
+    if not (path / "pretrained.json").exists():
+        known = sorted(p.name for p in pathlib.Path(root).iterdir()) if pathlib.Path(root).exists() else []
+        raise CheckpointError(f"no pretrained policy for {env_name!r} under {root}; "
+                              f"shipped: {', '.join(known) or 'none'}")
+    meta = json.loads((path / "pretrained.json").read_text())
+    if meta.get("env") != env_name:
+        raise CheckpointError(f"{path} holds a policy of env {meta.get('env')!r}, not {env_name!r}")
+    tree = restore_pytree(path / "params", pretrained_target(obs_size, action_size, sac_config))
+    return tree, meta

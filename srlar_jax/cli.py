@@ -44,6 +44,10 @@ class Args:
     """Replace an existing, non-empty run directory."""
     keep_checkpoints: int = 2
     """Chunk checkpoints kept in run_dir/checkpoints."""
+    time_limit: Optional[float] = None
+    """Stop before a chunk that would end past this many seconds of wall clock (compile
+    included, judged by the last chunk's time); the run is then saved with the chunks it
+    completed, and summary.json says it was stopped."""
 
 
 def _pre_parse(argv):
@@ -80,6 +84,18 @@ def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
                              "--overwrite to replace it or choose another --run-dir")
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
+
+
+def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict) -> None:
+    """Writes one seed's networks and normaliser (no optimiser state) as a small checkpoint,
+    with `meta` (env, returns, the command that made it) in pretrained.json beside it."""
+    one = jax.tree.map(lambda x: x[seed_index], sac_state)
+    tree = {"policy_params": one.policy_params, "q_params": one.q_params,
+            "target_q_params": one.target_q_params, "log_alpha": one.log_alpha,
+            "normalizer": one.normalizer}
+    path.mkdir(parents=True, exist_ok=True)
+    checkpoint.save_pytree(path / "params", tree)
+    checkpoint.write_json(path / "pretrained.json", meta)
 
 
 def parse(argv=None) -> tuple[Args, str]:
@@ -137,8 +153,15 @@ def main(argv=None) -> int:
     ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
     t_train = time.time()
+    stopped_early = False
     with open(csv_path, "w", newline="") as f:
         for c in range(cfg.num_chunks):
+            if (args.time_limit is not None and c > 0
+                    and time.time() - t0 + chunk_times[-1] > args.time_limit):
+                stopped_early = True
+                print(f"  time limit of {args.time_limit:.0f}s reached after {c} of "
+                      f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
+                break
             tc = time.time()
             rs, m = chunk(rs)
             m = jax.device_get(m)
@@ -173,8 +196,16 @@ def main(argv=None) -> int:
             print(line + f" | ETA {_fmt_time(eta)}", flush=True)
 
     checkpoint.save_pytree(run_dir / "policy", rs.sac)
+    best = int(np.argmax(last["eval/return"]))
+    export_pretrained(run_dir / "pretrained", rs.sac, best, {
+        "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,
+        "device_kind": devices[0].device_kind, "git_revision": _git_revision(),
+        "env_steps": int(last["env_steps"][best]),
+        **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
+        "sac": dataclasses.asdict(cfg.sac)})
     steady = chunk_times[1:] or chunk_times
     summary = {
+        "stopped_by_time_limit": stopped_early, "chunks_completed": len(chunk_times),
         "command": command, "size": size_note, "device_kind": devices[0].device_kind,
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),

@@ -142,7 +142,7 @@ def detect_size() -> Size:
 # Full-size settings per task (GPU). Chosen for MJX's throughput: many envs, several gradient
 # steps per iteration on large batches.
 _FULL = {
-    "ant": dict(num_envs=2048, total_env_steps=50_000_000, batch_size=4096,
+    "ant": dict(num_envs=1024, total_env_steps=60_000_000, batch_size=4096,
                 grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
     "halfcheetah": dict(num_envs=2048, total_env_steps=30_000_000, batch_size=4096,
                         grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),

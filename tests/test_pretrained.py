@@ -1,0 +1,55 @@
+"""The shipped training-phase policies load into the default networks and act sensibly."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srlar_jax import checkpoint, envs
+from srlar_jax.sac import SACConfig, make_sac
+
+
+def _sizes(name):
+    env = envs.make(name, "train")
+    return env, jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1], env.action_size
+
+
+@pytest.mark.parametrize("name", envs.TASKS)
+def test_shipped_policy_loads_with_its_metadata(name):
+    env, obs, act = _sizes(name)
+    tree, meta = checkpoint.load_pretrained(name, obs, act, SACConfig())
+    assert meta["env"] == name and meta["phase"] == "train"
+    assert {"command", "env_steps", "eval/return", "device_kind"} <= set(meta)
+    assert np.all(np.isfinite(jax.tree.leaves(tree)[0]))
+
+
+def test_shipped_policy_of_other_widths_is_refused():
+    env, obs, act = _sizes("ant")
+    with pytest.raises(checkpoint.CheckpointError, match="config expects"):
+        checkpoint.load_pretrained("ant", obs, act, SACConfig(policy_hidden=(64, 64)))
+    with pytest.raises(checkpoint.CheckpointError, match="shipped: ant"):
+        checkpoint.load_pretrained("humanoid", obs, act, SACConfig())
+
+
+def test_pretrained_ant_walks_forward_on_the_cpu():
+    # Independent of the GPU run that made it: 150 steps of the deterministic policy in the
+    # normal env, on this machine.
+    env, obs, act = _sizes("ant")
+    tree, meta = checkpoint.load_pretrained("ant", obs, act, SACConfig())
+    sac = make_sac(obs, act, SACConfig())
+
+    @jax.jit
+    def rollout(key):
+        state = jax.vmap(env.reset)(jax.random.split(key, 4))
+
+        def one(s, _):
+            a = sac.policy(tree["policy_params"], tree["normalizer"], s.obs, deterministic=True)
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.metrics["forward_velocity"], s.done)
+
+        return jax.lax.scan(one, state, None, length=150)[1]
+
+    vel, done = jax.device_get(rollout(jax.random.PRNGKey(0)))
+    alive = np.cumsum(done, axis=0) == 0
+    assert alive[:100].all()  # no flip in the first 100 steps
+    assert vel[50:][alive[50:]].mean() > 1.0  # m/s: it walks, it does not just stand
