@@ -137,8 +137,15 @@ class RecoveryEnv(PipelineEnv):
     def recovery_qpos(self) -> np.ndarray:
         raise NotImplementedError
 
+    reset_noise: float = 0.1
+
     def normal_reset(self, rng) -> tuple[jax.Array, jax.Array]:
-        raise NotImplementedError
+        """Init pose + U(-noise, noise) on positions, N(0, noise^2) on velocities (gym's Ant
+        and HalfCheetah); Hopper and Walker2d override it."""
+        r1, r2 = jax.random.split(rng)
+        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
+        qd = self.reset_noise * jax.random.normal(r2, (self.sys.qd_size(),))
+        return q, qd
 
     def recovery_reset(self, rng) -> tuple[jax.Array, jax.Array]:
         return self._spawn_q, jnp.zeros(self.sys.qd_size())
@@ -225,12 +232,6 @@ class Ant(RecoveryEnv):
         q[3:7] = [0.0, 1.0, 0.0, 0.0]  # 180-degree roll about x
         return q
 
-    def normal_reset(self, rng):
-        r1, r2 = jax.random.split(rng)
-        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
-        qd = self.reset_noise * jax.random.normal(r2, (self.sys.qd_size(),))
-        return q, qd
-
     def is_ood(self, ps):
         z = ps.x.pos[0, 2]
         flipped = _quat_up_z(ps.q[3:7]) < 0.0
@@ -260,12 +261,6 @@ class HalfCheetah(RecoveryEnv):
         q[2] = np.deg2rad(-165.0)
         q[1] = -0.5
         return q
-
-    def normal_reset(self, rng):
-        r1, r2 = jax.random.split(rng)
-        q = jnp.asarray(self._init_q, jnp.float32) + _uniform(r1, (self.sys.q_size(),), self.reset_noise)
-        qd = self.reset_noise * jax.random.normal(r2, (self.sys.qd_size(),))
-        return q, qd
 
     def recovery_reset(self, rng):
         return self._spawn_q, self.reset_noise * jax.random.normal(rng, (self.sys.qd_size(),))
