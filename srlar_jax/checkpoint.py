@@ -111,18 +111,28 @@ def pretrained_target(obs_size: int, action_size: int, sac_config) -> dict:
             "normalizer": state.normalizer}
 
 
-def load_pretrained(env_name: str, obs_size: int, action_size: int, sac_config,
-                    root=PRETRAINED) -> tuple[dict, dict]:
-    """(networks, metadata) of the training-phase policy shipped for `env_name`.
-
-    Refuses a checkpoint whose shapes do not fit `sac_config` (e.g. other hidden widths)."""
-    path = pathlib.Path(root) / env_name
+def load_pretrained_dir(path, env_name: str, obs_size: int, action_size: int,
+                        sac_config) -> tuple[dict, dict]:
+    """(networks, metadata) of a pretrained directory (params/ + pretrained.json), as a run
+    writes into run_dir/pretrained. Refuses another env's policy and networks whose shapes do
+    not fit `sac_config` (e.g. other hidden widths)."""
+    path = pathlib.Path(path)
     if not (path / "pretrained.json").exists():
-        known = sorted(p.name for p in pathlib.Path(root).iterdir()) if pathlib.Path(root).exists() else []
-        raise CheckpointError(f"no pretrained policy for {env_name!r} under {root}; "
-                              f"shipped: {', '.join(known) or 'none'}")
+        raise CheckpointError(f"{path} is not a pretrained directory: no pretrained.json "
+                              "(a run writes one into run_dir/pretrained)")
     meta = json.loads((path / "pretrained.json").read_text())
     if meta.get("env") != env_name:
         raise CheckpointError(f"{path} holds a policy of env {meta.get('env')!r}, not {env_name!r}")
     tree = restore_pytree(path / "params", pretrained_target(obs_size, action_size, sac_config))
     return tree, meta
+
+
+def load_pretrained(env_name: str, obs_size: int, action_size: int, sac_config,
+                    root=PRETRAINED) -> tuple[dict, dict]:
+    """(networks, metadata) of the training-phase policy shipped for `env_name`."""
+    root = pathlib.Path(root)
+    if not (root / env_name / "pretrained.json").exists():
+        known = sorted(p.name for p in root.iterdir()) if root.exists() else []
+        raise CheckpointError(f"no pretrained policy for {env_name!r} under {root}; "
+                              f"shipped: {', '.join(known) or 'none'}")
+    return load_pretrained_dir(root / env_name, env_name, obs_size, action_size, sac_config)

@@ -42,6 +42,10 @@ class Args:
     """Where the run is written; default runs/<env>-<phase>-<time>."""
     overwrite: bool = False
     """Replace an existing, non-empty run directory."""
+    init_from: Optional[str] = None
+    """Warm start: a pretrained directory (a run's pretrained/, with pretrained.json) or
+    "shipped" for the policy shipped for --env. Networks and normaliser are loaded, optimiser
+    states and the buffer start fresh."""
     keep_checkpoints: int = 2
     """Chunk checkpoints kept in run_dir/checkpoints."""
     time_limit: Optional[float] = None
@@ -98,6 +102,16 @@ def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict
     checkpoint.write_json(path / "pretrained.json", meta)
 
 
+def _load_initial_networks(source: str, cfg: Config) -> dict:
+    env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
+    obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    path = checkpoint.PRETRAINED / cfg.env if source == "shipped" else pathlib.Path(source)
+    tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
+    print(f"  warm start from {path} (eval return {meta.get('eval/return', float('nan')):.1f} "
+          f"after {meta.get('env_steps', 0)} env steps)", flush=True)
+    return tree
+
+
 def parse(argv=None) -> tuple[Args, str]:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = _pre_parse(argv)
@@ -117,10 +131,20 @@ def parse(argv=None) -> tuple[Args, str]:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except checkpoint.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _main(argv=None) -> int:
     args, size_note = parse(argv)
     cfg = args.config
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
 
+    # Everything that can refuse the run does so before the run directory is touched.
+    initial = None if args.init_from is None else _load_initial_networks(args.init_from, cfg)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
     _prepare_run_dir(run_dir, args.overwrite)
@@ -128,14 +152,14 @@ def main(argv=None) -> int:
     devices = jax.devices()
     checkpoint.write_json(run_dir / "config.json", {
         "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
-        "git_revision": _git_revision(), "devices": [str(d) for d in devices],
+        "init_from": args.init_from, "git_revision": _git_revision(), "devices": [str(d) for d in devices],
         "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase} / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
           f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
 
-    trainer = train_lib.make_trainer(cfg)
+    trainer = train_lib.make_trainer(cfg, initial)
     init, chunk = train_lib.compiled_seed_functions(trainer)
     keys = train_lib.seed_keys(cfg)
     t0 = time.time()

@@ -74,8 +74,12 @@ def _flatten_time(x):
     return x.reshape((-1,) + x.shape[2:])
 
 
-def make_trainer(config: Config) -> Trainer:
-    """Builds the pure per-seed functions of a run of `config`."""
+def make_trainer(config: Config, initial_networks: dict | None = None) -> Trainer:
+    """Builds the pure per-seed functions of a run of `config`.
+
+    `initial_networks` (a tree as `checkpoint.load_pretrained` returns: policy, critics,
+    log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
+    states start fresh and the buffer is prefilled with random actions as in a new run."""
     env = envs.make(config.env, config.phase, config.episode_length)
     obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
     sac = make_sac(obs_size, env.action_size, config.sac)
@@ -132,6 +136,8 @@ def make_trainer(config: Config) -> Trainer:
         """Fresh networks and envs, and a buffer prefilled with random-action transitions."""
         k_sac, k_env, k_pre, key = jax.random.split(key, 4)
         sac_state = sac.init(k_sac)
+        if initial_networks is not None:
+            sac_state = sac_state.replace(**initial_networks)
         start = v_reset(jax.random.split(k_env, n_envs))
         buf = buffer.init(example_transition())
 
@@ -231,9 +237,10 @@ def make_trainer(config: Config) -> Trainer:
     return Trainer(config, env, sac, buffer, init, run_chunk, evaluate)
 
 
-def make_train(config: Config) -> Callable[[jax.Array], tuple[RunState, dict]]:
+def make_train(config: Config, initial_networks: dict | None = None
+               ) -> Callable[[jax.Array], tuple[RunState, dict]]:
     """A pure `train(key) -> (final RunState, metrics stacked over chunks)` for one seed."""
-    trainer = make_trainer(config)
+    trainer = make_trainer(config, initial_networks)
 
     def train(key):
         rs = trainer.init(key)

@@ -29,6 +29,8 @@ def test_shipped_policy_of_other_widths_is_refused():
         checkpoint.load_pretrained("ant", obs, act, SACConfig(policy_hidden=(64, 64)))
     with pytest.raises(checkpoint.CheckpointError, match="shipped: ant"):
         checkpoint.load_pretrained("humanoid", obs, act, SACConfig())
+    with pytest.raises(checkpoint.CheckpointError, match="policy of env 'hopper', not 'ant'"):
+        checkpoint.load_pretrained_dir(checkpoint.PRETRAINED / "hopper", "ant", obs, act, SACConfig())
 
 
 def test_pretrained_ant_walks_forward_on_the_cpu():
@@ -53,3 +55,36 @@ def test_pretrained_ant_walks_forward_on_the_cpu():
     alive = np.cumsum(done, axis=0) == 0
     assert alive[:100].all()  # no flip in the first 100 steps
     assert vel[50:][alive[50:]].mean() > 1.0  # m/s: it walks, it does not just stand
+
+
+def test_warm_start_loads_the_networks_into_every_seed():
+    from srlar_jax import config as config_lib, train
+
+    cfg = config_lib.preset("hopper", "demo", num_envs=2, min_replay_size=4, num_seeds=2,
+                            sac=SACConfig())
+    env, obs, act = _sizes("hopper")
+    tree, _ = checkpoint.load_pretrained("hopper", obs, act, cfg.sac)
+    trainer = train.make_trainer(cfg, tree)
+    rs = jax.jit(jax.vmap(trainer.init))(train.seed_keys(cfg))
+    for i in range(2):
+        jax.tree.map(np.testing.assert_array_equal,
+                     jax.tree.map(lambda x: x[i], rs.sac.policy_params), tree["policy_params"])
+    # The normaliser carries on from the pretrained statistics (prefill data merged in).
+    assert float(rs.sac.normalizer.count[0]) > float(tree["normalizer"].count)
+
+
+def test_cli_refuses_a_warm_start_that_does_not_fit(tmp_path):
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--size", "demo",
+                        "--init-from", "shipped", "--run-dir", str(run)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stderr
+    assert "config expects" in r.stderr and "checkpoint has shape" in r.stderr
+    assert not run.exists()
+    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--size", "demo",
+                        "--init-from", str(tmp_path), "--run-dir", str(run)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "no pretrained.json" in r.stderr
