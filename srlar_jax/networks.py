@@ -118,3 +118,31 @@ class RunningStats:
         """(x - mean) / std; the identity until statistics exist."""
         has = self.count > 0
         return jnp.where(has, (x - self.mean) / self.std, x)
+
+
+# --- state-action abstraction (SRL-AR, Eq. 1) --------------------------------------------------
+
+
+class Encoder(nn.Module):
+    """phi(s, a): an MLP to an L2-normalised embedding, so every distance is at most 2 and the
+    push term of Eq. 1 cannot diverge (DESIGN.md, "Encoder and loss")."""
+
+    embed_dim: int = 32
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        z = MLP(self.hidden, self.embed_dim)(jnp.concatenate([obs, action], axis=-1))
+        return z / jnp.maximum(jnp.linalg.norm(z, axis=-1, keepdims=True), 1e-6)
+
+
+class Discriminator(nn.Module):
+    """w(phi1, phi2) in [0, 1]: the predicted probability that the two pairs' returns fall in
+    different bins. Symmetric in its arguments (features |phi1 - phi2| and phi1 * phi2)."""
+
+    hidden: Sequence[int] = (64,)
+
+    @nn.compact
+    def __call__(self, phi1, phi2):
+        x = jnp.concatenate([jnp.abs(phi1 - phi2), phi1 * phi2], axis=-1)
+        return jax.nn.sigmoid(MLP(self.hidden, 1)(x)[..., 0])

@@ -1,0 +1,119 @@
+"""Return-based state-action abstraction (SRL-AR, Section 3.1, Algorithm 1, Eq. 1).
+
+- `returns_to_go`: the estimate of Z^pi(s, a) stored with every transition: the discounted
+  return within the rollout chunk, cut at terminations, bootstrapped with the target critic's
+  value where the chunk ends or the time limit cut the episode (DESIGN.md, "Returns and bins").
+- `ReturnRange`, `bin_index`, `is_positive`: K equal-width bins over running return extremes
+  kept on the device; B+ is the top `num_positive_bins` bins, B- the rest.
+- `pair_labels`: y = 1[bin(s1, a1) != bin(s2, a2)] (Algorithm 1).
+- `make_contrastive_loss`: the hierarchical contrastive loss of Eq. 1.
+
+These are pure functions, used by the retraining step and importable on their own.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Distance = Literal["euclidean", "cosine"]
+
+
+def returns_to_go(rewards, terminations, truncations, bootstrap_values, discount: float):
+    """Discounted returns-to-go of a time-major chunk (T, ...).
+
+    Z_t = r_t + gamma * (1 - term_t) * next_t, where next_t is the bootstrap value V(s'_t)
+    at the chunk's last step or where the time limit truncated the episode (the next row
+    then belongs to a new episode), and Z_{t+1} otherwise. `bootstrap_values[t]` is V of the
+    true next state of row t.
+    """
+
+    def back(z_next, row):
+        r, term, trunc, v, last = row
+        nxt = jnp.where(last | (trunc > 0), v, z_next)
+        z = r + discount * (1.0 - term) * nxt
+        return z, z
+
+    last = jnp.zeros(rewards.shape[:1], bool).at[-1].set(True)
+    last = last.reshape(last.shape + (1,) * (rewards.ndim - 1))
+    last = jnp.broadcast_to(last, rewards.shape)
+    _, z = jax.lax.scan(back, jnp.zeros_like(rewards[0]),
+                        (rewards, terminations, truncations, bootstrap_values, last),
+                        reverse=True)
+    return z
+
+
+@struct.dataclass
+class ReturnRange:
+    """Running extremes [R_min, R_max] of the returns seen (anchor set and replay data)."""
+
+    r_min: jax.Array
+    r_max: jax.Array
+
+    @classmethod
+    def init(cls) -> "ReturnRange":
+        return cls(jnp.asarray(jnp.inf), jnp.asarray(-jnp.inf))
+
+    def update(self, z: jax.Array, valid: jax.Array | None = None) -> "ReturnRange":
+        valid = jnp.ones(z.shape, bool) if valid is None else valid
+        return ReturnRange(jnp.minimum(self.r_min, jnp.min(jnp.where(valid, z, jnp.inf))),
+                           jnp.maximum(self.r_max, jnp.max(jnp.where(valid, z, -jnp.inf))))
+
+
+def bin_index(z, r_min, r_max, num_bins: int):
+    """Bin of each return among `num_bins` equal-width bins over [r_min, r_max]; values outside
+    go to the end bins; everything is bin 0 while the range is empty or a point."""
+    width = (r_max - r_min) / num_bins
+    ok = jnp.isfinite(width) & (width > 0)
+    idx = jnp.floor((z - r_min) / jnp.where(ok, width, 1.0))
+    return jnp.where(ok, jnp.clip(idx, 0, num_bins - 1), 0).astype(jnp.int32)
+
+
+def is_positive(bins, num_bins: int, num_positive_bins: int):
+    """True for the bins of B+ (the top `num_positive_bins` bins)."""
+    return bins >= num_bins - num_positive_bins
+
+
+def pair_labels(bins1, bins2):
+    """y = 1[b(s1, a1) != b(s2, a2)] as float."""
+    return (bins1 != bins2).astype(jnp.float32)
+
+
+def distance(x, y, kind: Distance = "euclidean"):
+    """dis(x, y) over the last axis: Euclidean, or cosine distance 1 - <x, y> (unit vectors)."""
+    if kind == "euclidean":
+        return jnp.sqrt(jnp.maximum(jnp.sum((x - y) ** 2, axis=-1), 1e-12))
+    if kind == "cosine":
+        return 1.0 - jnp.sum(x * y, axis=-1)
+    raise ValueError(f"unknown distance {kind!r}; known: euclidean, cosine")
+
+
+def make_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float,
+                          dis: Distance = "euclidean") -> Callable:
+    """Eq. 1: E[(w(phi1, phi2) - y)^2] + lambda1 dis(phi+, phi+) - lambda2 dis(phi+, phi-).
+
+    The pull term averages over pairs with both members in B+, the push term over pairs with
+    exactly one member in B+ (an empty group contributes 0).
+    """
+
+    def loss(params, obs1, act1, obs2, act2, bins1, bins2, pos1, pos2):
+        """params = {"encoder": ..., "discriminator": ...}; returns (loss, metrics)."""
+        phi1 = encoder.apply(params["encoder"], obs1, act1)
+        phi2 = encoder.apply(params["encoder"], obs2, act2)
+        w = discriminator.apply(params["discriminator"], phi1, phi2)
+        y = pair_labels(bins1, bins2)
+        discrimination = jnp.mean((w - y) ** 2)
+        d = distance(phi1, phi2, dis)
+        both = (pos1 & pos2).astype(jnp.float32)
+        cross = (pos1 ^ pos2).astype(jnp.float32)
+        pull = jnp.sum(d * both) / jnp.maximum(jnp.sum(both), 1.0)
+        push = jnp.sum(d * cross) / jnp.maximum(jnp.sum(cross), 1.0)
+        total = discrimination + lambda1 * pull - lambda2 * push
+        acc = jnp.mean((w > 0.5) == (y > 0.5))
+        return total, {"encoder/discrimination": discrimination, "encoder/pull": pull,
+                       "encoder/push": push, "encoder/w_accuracy": acc}
+
+    return loss
