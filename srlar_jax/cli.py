@@ -54,10 +54,14 @@ class Args:
     completed, and summary.json says it was stopped."""
 
 
+class UsageError(ValueError):
+    """Bad command-line input; main prints it on one line and exits with status 2."""
+
+
 def _pre_parse(argv):
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--env", default="ant")
-    p.add_argument("--phase", default="train")
+    p.add_argument("--phase", default="recover")
     p.add_argument("--size", default="auto")
     known, _ = p.parse_known_args(argv)
     return known
@@ -84,7 +88,7 @@ def _fmt_time(s: float) -> str:
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
     if path.exists() and any(path.iterdir()):
         if not overwrite:
-            raise SystemExit(f"error: run directory {path} exists and is not empty; pass "
+            raise UsageError(f"run directory {path} exists and is not empty; pass "
                              "--overwrite to replace it or choose another --run-dir")
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -102,29 +106,30 @@ def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict
     checkpoint.write_json(path / "pretrained.json", meta)
 
 
-def _load_initial_networks(source: str, cfg: Config) -> dict:
+def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
     obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
     path = checkpoint.PRETRAINED / cfg.env if source == "shipped" else pathlib.Path(source)
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
-    print(f"  warm start from {path} (eval return {meta.get('eval/return', float('nan')):.1f} "
+    what = "pi_pre" if cfg.phase == "recover" else "warm start"
+    print(f"  {what} from {path} (normal-env eval return {meta.get('eval/return', float('nan')):.1f} "
           f"after {meta.get('env_steps', 0)} env steps)", flush=True)
-    return tree
+    return tree, meta
 
 
 def parse(argv=None) -> tuple[Args, str]:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = _pre_parse(argv)
     if pre.env not in envs.TASKS:
-        raise SystemExit(f"error: unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
+        raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
     if pre.size not in ("auto", "full", "demo"):
-        raise SystemExit(f"error: --size must be auto, full or demo, got {pre.size!r}")
+        raise UsageError(f"--size must be auto, full or demo, got {pre.size!r}")
     size = config_lib.detect_size() if pre.size == "auto" else pre.size
     try:
         default = Args(config=config_lib.preset(pre.env, size, phase=pre.phase), size=pre.size)
         args = tyro.cli(Args, default=default, args=argv)
     except ConfigError as e:
-        raise SystemExit(f"error: {e}") from None
+        raise UsageError(str(e)) from None
     reason = (f"auto: JAX backend is {jax.default_backend()}" if pre.size == "auto"
               else "chosen with --size")
     return args, f"{size} ({reason})"
@@ -133,7 +138,7 @@ def parse(argv=None) -> tuple[Args, str]:
 def main(argv=None) -> int:
     try:
         return _main(argv)
-    except checkpoint.CheckpointError as e:
+    except (UsageError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
@@ -144,7 +149,12 @@ def _main(argv=None) -> int:
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
 
     # Everything that can refuse the run does so before the run directory is touched.
-    initial = None if args.init_from is None else _load_initial_networks(args.init_from, cfg)
+    if cfg.phase == "recover" and args.init_from is not None:
+        raise UsageError("--init-from is for the training phase; the recovery phase loads "
+                         "pi_pre from --retrain.pretrained")
+    source = cfg.retrain.pretrained if cfg.phase == "recover" else args.init_from
+    initial, pre_meta = (None, {}) if source is None else _load_initial_networks(source, cfg)
+    pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
     _prepare_run_dir(run_dir, args.overwrite)
@@ -154,7 +164,9 @@ def _main(argv=None) -> int:
         "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
         "init_from": args.init_from, "git_revision": _git_revision(), "devices": [str(d) for d in devices],
         "device_kind": devices[0].device_kind})
-    print(f"srlar_jax: {cfg.env} / phase {cfg.phase} / size {size_note}", flush=True)
+    print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
+          + (f" / method {cfg.retrain.method}" if cfg.phase == "recover" else "")
+          + f" / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
           f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
@@ -188,7 +200,11 @@ def _main(argv=None) -> int:
                 break
             tc = time.time()
             rs, m = chunk(rs)
-            m = jax.device_get(m)
+            m = dict(jax.device_get(m))
+            if pretrained_return:
+                # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
+                # normal-env return.
+                m["eval/return_ratio_to_pretrained"] = np.asarray(m["eval/return"]) / pretrained_return
             dt = time.time() - tc
             chunk_times.append(dt)
             wall = time.time() - t0
@@ -216,7 +232,10 @@ def _main(argv=None) -> int:
                     + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
                     + f" | train return {np.mean(m['train/return']):.1f}")
             if cfg.phase == "recover":
-                line += f" | returned {np.mean(m['eval/returned_fraction']):.2f}"
+                line += (f" | returned {np.mean(m['eval/returned_fraction']):.2f} after "
+                         f"{np.mean(m['eval/steps_to_return']):.0f} steps")
+                if pretrained_return:
+                    line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
             print(line + f" | ETA {_fmt_time(eta)}", flush=True)
 
     checkpoint.save_pytree(run_dir / "policy", rs.sac)

@@ -18,6 +18,8 @@ from srlar_jax import envs
 from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
+Method = Literal["srlar", "aux_only", "kl_only", "sac"]
+METHODS = ("srlar", "aux_only", "kl_only", "sac")
 
 
 class ConfigError(ValueError):
@@ -26,6 +28,63 @@ class ConfigError(ValueError):
     def __init__(self, field: str, message: str):
         super().__init__(f"config field '{field}': {message}")
         self.field = field
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrainConfig:
+    """The retraining phase (phase "recover"): SRL-AR and its ablations, on one code path.
+
+    | method   | aux reward (Eq. 2) | KL to pi_pre (Eq. 3) | encoder (Eq. 1) |
+    | srlar    | yes                | yes                  | yes             |
+    | aux_only | yes                | no                   | yes             |
+    | kl_only  | no                 | yes                  | no              |
+    | sac      | no (OOD reward 0)  | no                   | no              |
+    """
+
+    method: Method = "srlar"
+    """srlar, aux_only, kl_only or sac (the baseline: OOD reward 0, no aux reward, no KL)."""
+    pretrained: str = "shipped"
+    """pi_pre: "shipped" (the policy shipped for --env) or a run's pretrained/ directory."""
+    kl_beta: float = 0.1
+    """beta of Eq. 3 (srlar, kl_only)."""
+    num_bins: int = 10
+    """K: equal-width return bins over [R_min, R_max]."""
+    num_positive_bins: int = 2
+    """|B+|: the top bins; the rest are B-."""
+    anchors_per_bin: int = 8
+    """N: anchors drawn per bin of B+ and from B- for each update."""
+    aux_alpha: float = 1.0
+    """alpha of Eq. 2."""
+    max_aux_reward: float = 10.0
+    """r_aux is clipped to [0, max_aux_reward]."""
+    aux_reward_where: Literal["ood", "everywhere"] = "ood"
+    """Add r_aux in OOD states only (default, as the paper's ablation note and SeRO) or always."""
+    lambda1: float = 0.1
+    """Eq. 1: weight of the pull term within B+."""
+    lambda2: float = 0.1
+    """Eq. 1: weight of the push term between B+ and B-."""
+    distance: Literal["euclidean", "cosine"] = "euclidean"
+    """dis of Eq. 1 and 2."""
+    encoder_learning_rate: float = 3e-4
+    """Adam learning rate of the encoder phi and the discriminator w."""
+    embed_dim: int = 32
+    """Size of the L2-normalised embedding phi(s, a)."""
+    encoder_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the encoder MLP."""
+    discriminator_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of the discriminator MLP."""
+    anchor_envs: int = 64
+    """Envs that roll out pi_pre in the normal env to collect the anchor set."""
+    anchor_steps: int = 256
+    """Steps of that rollout: the anchor set holds anchor_envs * anchor_steps pairs."""
+
+    @property
+    def uses_aux_reward(self) -> bool:
+        return self.method in ("srlar", "aux_only")
+
+    @property
+    def uses_kl(self) -> bool:
+        return self.method in ("srlar", "kl_only")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +122,8 @@ class Config:
     """Episodes per evaluation (deterministic policy)."""
     sac: SACConfig = dataclasses.field(default_factory=SACConfig)
     """SAC hyperparameters."""
+    retrain: RetrainConfig = dataclasses.field(default_factory=RetrainConfig)
+    """Retraining (phase recover) settings; unused in phase train."""
 
     def __post_init__(self):
         validate(self)
@@ -132,6 +193,25 @@ def validate(c: Config) -> None:
         v = getattr(s, name)
         _require(len(v) >= 1 and all(isinstance(h, int) and h >= 1 for h in v), f"sac.{name}",
                  f"must be one or more positive widths, got {v!r}")
+    _require(s.kl_beta == 0.0, "sac.kl_beta",
+             "is set by the trainer from retrain.kl_beta and the method; leave it at 0")
+    r = c.retrain
+    _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
+    for name in ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"):
+        v = getattr(r, name)
+        _require(isinstance(v, int) and v >= 1, f"retrain.{name}", f"must be an integer >= 1, got {v!r}")
+    _require(1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
+             f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
+    for name in ("kl_beta", "aux_alpha", "lambda1", "lambda2"):
+        v = getattr(r, name)
+        _require(v >= 0 and math.isfinite(v), f"retrain.{name}", f"must be finite and >= 0, got {v}")
+    for name in ("max_aux_reward", "encoder_learning_rate"):
+        v = getattr(r, name)
+        _require(v > 0 and math.isfinite(v), f"retrain.{name}", f"must be finite and > 0, got {v}")
+    _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
+             f"must be ood or everywhere, got {r.aux_reward_where!r}")
+    _require(r.distance in ("euclidean", "cosine"), "retrain.distance",
+             f"must be euclidean or cosine, got {r.distance!r}")
 
 
 def detect_size() -> Size:
@@ -156,6 +236,13 @@ _FULL = {
 _DEMO = dict(num_envs=16, total_env_steps=16_000, batch_size=256, grad_updates_per_iteration=2,
              buffer_size=20_000, min_replay_size=1024, num_evals=4, num_eval_envs=4,
              episode_length=200)
+# Retraining: SeRO's budget is 1M env steps; MJX affords more. The demo on a CPU keeps the
+# pretrained networks and few envs.
+_RECOVER_FULL = dict(total_env_steps=10_000_000)
+_RECOVER_DEMO = dict(num_envs=8, total_env_steps=6_000, min_replay_size=512, batch_size=128,
+                     episode_length=200, num_eval_envs=4, num_evals=3,
+                     retrain=RetrainConfig(anchor_envs=8, anchor_steps=64,
+                                           encoder_hidden=(64, 64)))
 _DEMO_SAC = dict(policy_hidden=(64, 64), critic_hidden=(64, 64))
 
 
@@ -169,7 +256,10 @@ def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str =
     if size not in ("full", "demo"):
         raise ConfigError("size", f"must be auto, full or demo, got {size!r}")
     fields = dict(_FULL[env]) if size == "full" else dict(_DEMO)
-    sac_fields = {} if size == "full" else dict(_DEMO_SAC)
+    # Retraining loads pi_pre, so the networks keep the widths of the shipped policies.
+    sac_fields = {} if size == "full" or phase == "recover" else dict(_DEMO_SAC)
+    if phase == "recover":
+        fields.update(_RECOVER_FULL if size == "full" else _RECOVER_DEMO)
     sac = overrides.pop("sac", None)
     fields.update(overrides)
     return Config(env=env, phase=phase, sac=sac or SACConfig(**sac_fields), **fields)

@@ -343,3 +343,9 @@ def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH) 
     if name not in _REGISTRY:
         raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(TASKS)}")
     return _REGISTRY[name](phase=phase, episode_length=episode_length)
+
+
+def reset_where_done(done: jax.Array, start: State, state: State) -> State:
+    """Batched auto-reset: envs whose `done` is set continue from their `start` state."""
+    pick = lambda s, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), s, n)
+    return jax.tree.map(pick, start, state)

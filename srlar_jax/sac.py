@@ -54,6 +54,13 @@ class SACConfig:
     """Upper clip of the actor's log standard deviation."""
     normalize_observations: bool = True
     """Normalise observations by running mean / std before every network."""
+    kl_beta: float = 0.0
+    """beta of SRL-AR's Eq. 3: weight of KL(pi(.|s) || pi_pre(.|s)) in the actor loss, pi_pre
+    being the frozen reference policy in the state; 0 switches the term off."""
+    kl_log_std_floor: float = -5.0
+    """The KL of Eq. 3 is computed with both log-stds floored here. Out of distribution a
+    pretrained policy can be near-deterministic (measured on the shipped Ant, flipped:
+    log-std ~ -19 per dimension, KL ~ 1e12 unfloored), which would swamp the actor loss."""
 
 
 @struct.dataclass
@@ -67,6 +74,10 @@ class SACState:
     alpha_opt_state: optax.OptState
     normalizer: networks.RunningStats
     num_updates: jax.Array
+    # The frozen pretrained policy pi_pre of Eq. 3 and the normaliser it was trained with. At
+    # init they are copies of the fresh policy (the KL term is then 0); retraining sets them.
+    reference_policy_params: dict
+    reference_normalizer: networks.RunningStats
 
 
 class SAC(NamedTuple):
@@ -108,12 +119,19 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
         err = q - target[..., None]
         return 0.5 * jnp.mean(jnp.sum(err**2, axis=-1)), {"q_mean": jnp.mean(q)}
 
-    def actor_loss(policy_params, q_params, alpha, obs, key):
-        """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised."""
+    def actor_loss(policy_params, q_params, alpha, obs, key, reference=None):
+        """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
+        beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std) of pi_pre."""
         mean, log_std = dist(policy_params, obs)
         action, logp = networks.sample_tanh_gaussian(key, mean, log_std)
         q = jnp.min(critic.apply(q_params, obs, action), axis=-1)
-        return jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
+        loss, aux = jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
+        if reference is not None:
+            floor = lambda ls: jnp.maximum(ls, config.kl_log_std_floor)
+            ref_mean, ref_log_std = reference
+            kl = jnp.mean(networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std)))
+            loss, aux = loss + config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
+        return loss, aux
 
     def alpha_loss(log_alpha, policy_params, obs, key):
         """E[-alpha (log pi(a|s) + target entropy)]: alpha rises while entropy is too low."""
@@ -141,10 +159,11 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         policy_params = actor.init(k_pi, obs)
         q_params = critic.init(k_q, obs, jnp.zeros((1, action_size)))
         log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
+        normalizer = networks.RunningStats.init(obs_size)
         return SACState(policy_params, q_params, q_params, log_alpha,
                         policy_opt.init(policy_params), q_opt.init(q_params),
-                        alpha_opt.init(log_alpha), networks.RunningStats.init(obs_size),
-                        jnp.zeros((), jnp.int32))
+                        alpha_opt.init(log_alpha), normalizer, jnp.zeros((), jnp.int32),
+                        policy_params, normalizer)
 
     def normalize(state, obs):
         return state.normalizer.normalize(obs) if config.normalize_observations else obs
@@ -161,8 +180,13 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         q_updates, q_opt_state = q_opt.update(q_grads, state.q_opt_state)
         q_params = optax.apply_updates(state.q_params, q_updates)
 
+        reference = None
+        if config.kl_beta > 0:
+            ref_obs = (state.reference_normalizer.normalize(batch.obs)
+                       if config.normalize_observations else batch.obs)
+            reference = jax.lax.stop_gradient(actor.apply(state.reference_policy_params, ref_obs))
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
-            state.policy_params, q_params, alpha, obs, k_pi)
+            state.policy_params, q_params, alpha, obs, k_pi, reference)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, pi_updates)
 

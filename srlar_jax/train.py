@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
 
-from srlar_jax import envs
+from srlar_jax import envs, retrain
 from srlar_jax.config import Config
 from srlar_jax.replay import BufferState, ReplayBuffer, Transition
 from srlar_jax.sac import SAC, SACState, make_sac
@@ -58,6 +58,7 @@ class RunState:
     episodes: EpisodeStats
     env_steps: jax.Array  # int32: env steps taken so far (prefill included)
     key: jax.Array
+    retrain: Any = None  # retrain.RetrainState in phase "recover", else None
 
 
 class Trainer(NamedTuple):
@@ -68,6 +69,7 @@ class Trainer(NamedTuple):
     init: Callable[[jax.Array], RunState]  # one seed
     run_chunk: Callable[[RunState], tuple[RunState, dict]]  # one seed
     evaluate: Callable[[SACState, jax.Array], dict]
+    retrainer: retrain.Retrainer | None
 
 
 def _flatten_time(x):
@@ -82,7 +84,15 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     states start fresh and the buffer is prefilled with random actions as in a new run."""
     env = envs.make(config.env, config.phase, config.episode_length)
     obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
-    sac = make_sac(obs_size, env.action_size, config.sac)
+    recover = config.phase == "recover"
+    if recover and initial_networks is None:
+        raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "
+                         "networks as initial_networks (see checkpoint.load_pretrained)")
+    kl_beta = config.retrain.kl_beta if recover and config.retrain.uses_kl else 0.0
+    sac = make_sac(obs_size, env.action_size, dataclasses.replace(config.sac, kl_beta=kl_beta))
+    retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
+                                        sac) if recover else None)
+    label_returns = recover and config.retrain.uses_aux_reward
     buffer = ReplayBuffer(config.buffer_size)
     n_envs = config.num_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
@@ -107,8 +117,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
                     "true_return": jnp.sum(ep.true_ret * done),
                     "length": jnp.sum(ep.length * done),
                     "returned": jnp.sum(nstate.info["returned"] * done)}
-        pick = lambda s, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), s, n)
-        nstate = jax.tree.map(pick, start, nstate)
+        nstate = envs.reset_where_done(done, start, nstate)
         ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
         return nstate, ep, tr, finished
 
@@ -125,37 +134,55 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
 
         keys = jax.random.split(key, config.unroll_length)
         (env_state, episodes), (trs, fins) = jax.lax.scan(one, (env_state, episodes), keys)
-        return env_state, episodes, jax.tree.map(_flatten_time, trs), jax.tree.map(jnp.sum, fins)
+        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins)
 
-    def store(sac_state, buf, trs):
+    def store(sac_state, rstate, buf, trs):
+        """Labels a time-major chunk with its returns-to-go (where the method needs them),
+        updates the normaliser and inserts the chunk into the buffer."""
+        if label_returns:
+            trs = retrainer.label_returns(sac_state, trs)
+            rstate = retrainer.observe_returns(rstate, trs)
+        trs = jax.tree.map(_flatten_time, trs)
         if config.sac.normalize_observations:
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
-        return sac_state, buffer.add(buf, trs)
+        return sac_state, rstate, buffer.add(buf, trs)
+
+    def sgd_step(carry, xs):
+        (sac_state, rstate), (batch, key) = carry, xs
+        if recover:
+            sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key)
+        else:
+            sac_state, m = sac.update(sac_state, batch, key)
+        return (sac_state, rstate), m
 
     def init(key) -> RunState:
         """Fresh networks and envs, and a buffer prefilled with random-action transitions."""
-        k_sac, k_env, k_pre, key = jax.random.split(key, 4)
+        k_sac, k_env, k_pre, k_ret, key = jax.random.split(key, 5)
         sac_state = sac.init(k_sac)
         if initial_networks is not None:
-            sac_state = sac_state.replace(**initial_networks)
+            # The loaded policy is also pi_pre, the frozen reference of the KL term (Eq. 3).
+            sac_state = sac_state.replace(
+                **initial_networks,
+                reference_policy_params=initial_networks["policy_params"],
+                reference_normalizer=initial_networks["normalizer"])
+        rstate = retrainer.init(sac_state, k_ret) if recover else None
         start = v_reset(jax.random.split(k_env, n_envs))
         buf = buffer.init(example_transition())
 
         def prefill(carry, k):
-            sac_state, buf, env_state, episodes = carry
-            k_c, _ = jax.random.split(k)
-            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k_c,
+            sac_state, rstate, buf, env_state, episodes = carry
+            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k,
                                                   random_actions=True)
-            sac_state, buf = store(sac_state, buf, trs)
-            return (sac_state, buf, env_state, episodes), None
+            sac_state, rstate, buf = store(sac_state, rstate, buf, trs)
+            return (sac_state, rstate, buf, env_state, episodes), None
 
-        carry = (sac_state, buf, start, EpisodeStats.zeros(n_envs))
+        carry = (sac_state, rstate, buf, start, EpisodeStats.zeros(n_envs))
         n_pre = config.prefill_iterations
         if n_pre:
             carry, _ = jax.lax.scan(prefill, carry, jax.random.split(k_pre, n_pre))
-        sac_state, buf, env_state, _ = carry
+        sac_state, rstate, buf, env_state, _ = carry
         steps = jnp.asarray(n_pre * config.steps_per_iteration, jnp.int32)
-        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key)
+        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key, rstate)
 
     def evaluate(sac_state: SACState, key) -> dict:
         """Deterministic-policy episodes from fresh resets; recovery figures included."""
@@ -202,15 +229,15 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         key, k_col, k_sample, k_upd = jax.random.split(rs.key, 4)
         env_state, episodes, trs, fin = collect(rs.sac, rs.env_state, rs.episodes, start, k_col,
                                                 random_actions=False)
-        sac_state, buf = store(rs.sac, rs.buffer, trs)
+        sac_state, rstate, buf = store(rs.sac, rs.retrain, rs.buffer, trs)
         g, b = config.grad_updates_per_iteration, config.batch_size
         batches = jax.tree.map(lambda x: x.reshape((g, b) + x.shape[1:]),
                                buffer.sample(buf, k_sample, g * b))
-        sac_state, sac_metrics = jax.lax.scan(
-            lambda s, xs: sac.update(s, *xs), sac_state, (batches, jax.random.split(k_upd, g)))
+        (sac_state, rstate), step_metrics = jax.lax.scan(
+            sgd_step, (sac_state, rstate), (batches, jax.random.split(k_upd, g)))
         rs = RunState(sac_state, buf, env_state, episodes,
-                      rs.env_steps + config.steps_per_iteration, key)
-        return (rs, start), (jax.tree.map(jnp.mean, sac_metrics), fin)
+                      rs.env_steps + config.steps_per_iteration, key, rstate)
+        return (rs, start), (jax.tree.map(jnp.mean, step_metrics), fin)
 
     def run_chunk(rs: RunState) -> tuple[RunState, dict]:
         """`iterations_per_chunk` iterations then one evaluation; returns flat scalar metrics."""
@@ -222,7 +249,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
                                              length=config.iterations_per_chunk)
         fin = jax.tree.map(jnp.sum, fin)
         n_ep = jnp.maximum(fin["episodes"], 1)
-        metrics = {f"sac/{k}": jnp.mean(v) for k, v in sac_m.items()}
+        # SAC's metrics get a sac/ prefix; the retraining step's are already namespaced.
+        metrics = {(k if "/" in k else f"sac/{k}"): jnp.mean(v) for k, v in sac_m.items()}
         metrics.update({
             "env_steps": rs.env_steps,
             "train/episodes": fin["episodes"],
@@ -234,7 +262,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         metrics.update(evaluate(rs.sac, k_eval))
         return rs, metrics
 
-    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate)
+    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer)
 
 
 def make_train(config: Config, initial_networks: dict | None = None

@@ -78,13 +78,13 @@ def test_cli_refuses_a_warm_start_that_does_not_fit(tmp_path):
     import sys
 
     run = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--size", "demo",
-                        "--init-from", "shipped", "--run-dir", str(run)],
+    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--phase", "train",
+                        "--size", "demo", "--init-from", "shipped", "--run-dir", str(run)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stderr
     assert "config expects" in r.stderr and "checkpoint has shape" in r.stderr
     assert not run.exists()
-    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--size", "demo",
-                        "--init-from", str(tmp_path), "--run-dir", str(run)],
+    r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--phase", "train",
+                        "--size", "demo", "--init-from", str(tmp_path), "--run-dir", str(run)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "no pretrained.json" in r.stderr

@@ -140,3 +140,25 @@ def test_update_is_pure():
     jax.tree.map(np.testing.assert_array_equal, s1, s2)
     assert int(s1.num_updates) == 1 and int(state.num_updates) == 0
     assert set(m1) >= {"critic_loss", "actor_loss", "alpha", "entropy", "q_mean"}
+
+
+def test_kl_term_pulls_the_policy_to_the_reference():
+    # With Q flat (critic lr tiny) and a large beta, the actor's mean moves to pi_pre's.
+    cfg = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False, kl_beta=10.0,
+                    policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
+    sac = make_sac(2, 1, cfg)
+    state = sac.init(jax.random.PRNGKey(0))
+    ref = sac.init(jax.random.PRNGKey(1)).policy_params
+    state = state.replace(reference_policy_params=ref)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (64, 2))
+    batch = Transition(obs, jnp.zeros((64, 1)), jnp.zeros(64), obs, jnp.ones(64), jnp.zeros(64),
+                       jnp.zeros(64), jnp.zeros(64))
+    kl = lambda s: float(jnp.mean(networks.gaussian_kl(*sac.actor.apply(s.policy_params, obs),
+                                                       *sac.actor.apply(ref, obs))))
+    _, m0 = sac.update(state, batch, jax.random.PRNGKey(3))
+    np.testing.assert_allclose(m0["kl_to_pretrained"], kl(state), rtol=1e-5)
+    state = _train(sac, state, lambda k: batch, 500, jax.random.PRNGKey(4))
+    assert kl(state) < 0.05 * m0["kl_to_pretrained"]
+    # With itself as the reference the term is exactly 0.
+    same = state.replace(reference_policy_params=state.policy_params)
+    assert float(sac.update(same, batch, jax.random.PRNGKey(5))[1]["kl_to_pretrained"]) == 0.0

@@ -109,20 +109,21 @@ def _cli(*args, timeout=900):
 
 def test_cli_rejects_bad_input(tmp_path):
     r = _cli("--env", "humanoid")
-    assert r.returncode != 0 and "known envs: ant, halfcheetah, hopper, walker2d" in r.stderr
+    assert r.returncode == 2 and "known envs: ant, halfcheetah, hopper, walker2d" in r.stderr
     r = _cli("--env", "hopper", "--batch-size", "0", "--run-dir", str(tmp_path / "x"))
-    assert r.returncode != 0 and "'batch_size'" in r.stderr
+    assert r.returncode == 2 and "'batch_size'" in r.stderr
     assert not (tmp_path / "x").exists()  # nothing written for a refused config
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("results")
     r = _cli("--env", "hopper", "--size", "demo", "--run-dir", str(tmp_path / "full"))
-    assert r.returncode != 0 and "--overwrite" in r.stderr
+    assert r.returncode == 2 and "--overwrite" in r.stderr
     assert (tmp_path / "full" / "keep.txt").read_text() == "results"
 
 
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     run = tmp_path / "run"
-    r = _cli("--env", "hopper", "--size", "demo", "--num-envs", "4", "--total-env-steps", "400",
+    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+             "--total-env-steps", "400",
              "--min-replay-size", "64", "--num-evals", "2", "--episode-length", "30",
              "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
@@ -137,3 +138,16 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     assert summary["env_steps_per_seed"] >= 400
     assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
     assert not list(run.rglob("*.tmp"))
+
+
+def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--size", "demo", "--total-env-steps", "600", "--num-evals", "2",
+             "--episode-length", "30", "--run-dir", str(run))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "phase recover / method srlar" in r.stdout and "pi_pre from" in r.stdout
+    assert "returned" in r.stdout and "ratio" in r.stdout
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    for k in ("eval/return", "eval/returned_fraction", "eval/steps_to_return",
+              "eval/return_ratio_to_pretrained", "retrain/aux_reward", "sac/kl_to_pretrained"):
+        assert k in rows[-1], k

@@ -1,0 +1,158 @@
+"""What the retraining phase (phase "recover") adds to the SAC step: SRL-AR and its ablations.
+
+- The anchor set: pi_pre rolled out in the normal env, with the return-to-go of every
+  state-action pair (the in-distribution, high-return examples of DESIGN.md).
+- Return labels: Z^pi(s, a) of every collected transition (`abstraction.returns_to_go`,
+  bootstrapped with the target critic) and the running return range.
+- The step: Eq. 2's auxiliary reward from the anchor-sampling kernel is added to the batch's
+  reward, SAC updates with the KL term of Eq. 3 (set in its config), and the encoder and
+  discriminator take one step on Eq. 1.
+
+`make_retrainer(config, train_env, sac)` returns the pure functions; the method switch of
+`RetrainConfig` decides which parts run, on one code path.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from srlar_jax import abstraction, aux_reward, envs, networks
+from srlar_jax.config import Config
+from srlar_jax.replay import Transition
+from srlar_jax.sac import SAC, SACState
+
+
+@struct.dataclass
+class AnchorSet:
+    obs: jax.Array  # (M, obs_size)
+    action: jax.Array  # (M, action_size)
+    return_to_go: jax.Array  # (M,)
+
+
+@struct.dataclass
+class RetrainState:
+    encoder_params: dict  # {"encoder": phi, "discriminator": w}
+    encoder_opt_state: optax.OptState
+    return_range: abstraction.ReturnRange
+    anchor_set: AnchorSet
+
+
+class Retrainer(NamedTuple):
+    init: Callable[[SACState, jax.Array], RetrainState]
+    label_returns: Callable[[SACState, Transition], Transition]  # time-major chunk
+    observe_returns: Callable[[RetrainState, Transition], RetrainState]
+    update: Callable  # (sac_state, retrain_state, batch, key) -> (sac_state, retrain_state, metrics)
+    encoder: networks.Encoder
+    discriminator: networks.Discriminator
+
+
+def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC) -> Retrainer:
+    r = config.retrain
+    gamma = config.sac.discount
+    encoder = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
+    discriminator = networks.Discriminator(tuple(r.discriminator_hidden))
+    contrastive_loss = abstraction.make_contrastive_loss(encoder, discriminator, r.lambda1,
+                                                         r.lambda2, r.distance)
+    opt = optax.adam(r.encoder_learning_rate)
+    K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
+
+    def normalize(sac_state, obs):
+        return sac_state.normalizer.normalize(obs) if config.sac.normalize_observations else obs
+
+    def bootstrap_value(sac_state, next_obs):
+        """V(s') ~ min_i Q_target_i(s', tanh(mean pi(s'))): the value a chunk's return is
+        bootstrapped with."""
+        o = normalize(sac_state, next_obs)
+        mean, _ = sac.actor.apply(sac_state.policy_params, o)
+        return jnp.min(sac.critic.apply(sac_state.target_q_params, o, jnp.tanh(mean)), axis=-1)
+
+    def label_returns(sac_state, trs: Transition) -> Transition:
+        """Fills `return_to_go` of a time-major (T, n_envs) chunk."""
+        v = bootstrap_value(sac_state, trs.next_obs)
+        z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)
+        return trs.replace(return_to_go=z)
+
+    def collect_anchor_set(sac_state, key) -> AnchorSet:
+        """pi_pre (stochastic, as it acted in training) in the normal env: anchor_envs x
+        anchor_steps pairs with their returns-to-go."""
+        k_reset, k_roll = jax.random.split(key)
+        start = jax.vmap(train_env.reset)(jax.random.split(k_reset, r.anchor_envs))
+
+        def one(state, k):
+            a = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k)
+            n = jax.vmap(train_env.step)(state, a)
+            tr = Transition(state.obs, a, n.reward, n.obs, n.info["termination"],
+                            n.info["truncation"], n.metrics["ood"], jnp.zeros_like(n.reward))
+            return envs.reset_where_done(n.done > 0, start, n), tr
+
+        _, trs = jax.lax.scan(one, start, jax.random.split(k_roll, r.anchor_steps))
+        trs = label_returns(sac_state, trs)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        return AnchorSet(flat(trs.obs), flat(trs.action), flat(trs.return_to_go))
+
+    def init(sac_state: SACState, key) -> RetrainState:
+        k_anchor, k_enc, k_disc = jax.random.split(key, 3)
+        anchors = collect_anchor_set(sac_state, k_anchor)
+        obs, act = anchors.obs[:1], anchors.action[:1]
+        params = {"encoder": encoder.init(k_enc, obs, act),
+                  "discriminator": discriminator.init(k_disc, jnp.zeros((1, r.embed_dim)),
+                                                      jnp.zeros((1, r.embed_dim)))}
+        rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
+        return RetrainState(params, opt.init(params), rng, anchors)
+
+    def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
+        return rstate.replace(return_range=rstate.return_range.update(trs.return_to_go))
+
+    def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key):
+        """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
+        the encoder on Eq. 1."""
+        metrics = {}
+        if r.uses_aux_reward:
+            k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
+            params, rng, aset = rstate.encoder_params, rstate.return_range, rstate.anchor_set
+            b = batch.obs.shape[0]
+            pool_obs = jnp.concatenate([aset.obs, batch.obs])
+            pool_act = jnp.concatenate([aset.action, batch.action])
+            pool_bins = abstraction.bin_index(
+                jnp.concatenate([aset.return_to_go, batch.return_to_go]), rng.r_min, rng.r_max, K)
+            anchors = aux_reward.sample_anchors(k_anchor, pool_bins, jnp.ones_like(pool_bins, bool),
+                                                K, P, N)
+            idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
+            phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
+                                       pool_act[idx])
+            phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs), batch.action)
+            d_plus, d_minus = aux_reward.distance_sums(
+                phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
+                phi_anchor[P * N:], anchors.negative_mask, r.distance)
+            r_aux = jax.lax.stop_gradient(
+                aux_reward.aux_reward(d_plus, d_minus, r.aux_alpha, r.max_aux_reward))
+            applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
+            batch = batch.replace(reward=batch.reward + applies * r_aux)
+
+            # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows: without
+            # the anchors, early retraining batches (all OOD, return ~0) hold no B+ pair.
+            rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
+            e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
+            e_act = jnp.concatenate([batch.action, aset.action[rows]])
+            e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
+            e_pos = abstraction.is_positive(e_bins, K, P)
+            perm = jax.random.permutation(k_pair, 2 * b)
+            (enc_loss, enc_m), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
+                params, e_obs, e_act, e_obs[perm], e_act[perm], e_bins, e_bins[perm], e_pos,
+                e_pos[perm])
+            updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
+            rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
+                                    encoder_opt_state=opt_state)
+            metrics = {"retrain/aux_reward": jnp.mean(r_aux),
+                       "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
+                       "retrain/positive_fraction": jnp.mean(e_pos[:b]),
+                       "encoder/loss": enc_loss, **enc_m}
+        sac_state, sac_metrics = sac.update(sac_state, batch, key)
+        return sac_state, rstate, {**sac_metrics, **metrics}
+
+    return Retrainer(init, label_returns, observe_returns, update, encoder, discriminator)

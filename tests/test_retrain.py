@@ -1,0 +1,90 @@
+"""The retraining phase: every method runs on the one code path and logs the recovery
+metrics; each switch turns on exactly its parts."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from srlar_jax import checkpoint, config as config_lib, envs, train
+from srlar_jax.sac import SACConfig
+
+SAC_TINY = SACConfig(policy_hidden=(16,), critic_hidden=(16,))
+
+
+def _tiny(method):
+    return config_lib.Config(
+        env="hopper", phase="recover", num_envs=4, num_seeds=1, total_env_steps=4 * 2 * 16 + 64,
+        episode_length=40, unroll_length=2, grad_updates_per_iteration=2, batch_size=32,
+        buffer_size=512, min_replay_size=64, num_evals=2, num_eval_envs=2, sac=SAC_TINY,
+        retrain=config_lib.RetrainConfig(method=method, num_bins=4, num_positive_bins=1,
+                                         anchors_per_bin=4, embed_dim=8, encoder_hidden=(16,),
+                                         discriminator_hidden=(8,), anchor_envs=4,
+                                         anchor_steps=16))
+
+
+def _pi_pre(cfg):
+    # A stand-in pi_pre of the tiny widths (the shipped policies are 256x256).
+    env = envs.make(cfg.env, "train", cfg.episode_length)
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    from srlar_jax.sac import make_sac
+    state = make_sac(obs, env.action_size, cfg.sac).init(jax.random.PRNGKey(42))
+    target = checkpoint.pretrained_target(obs, env.action_size, cfg.sac)
+    return {k: getattr(state, k) for k in target}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = {}
+    for method in config_lib.METHODS:
+        cfg = _tiny(method)
+        out[method] = jax.device_get(jax.jit(train.make_train(cfg, _pi_pre(cfg)))(jax.random.PRNGKey(0)))
+    return out
+
+
+RECOVERY_METRICS = {"eval/return", "eval/true_return", "eval/returned_fraction",
+                    "eval/steps_to_return", "train/returned_fraction", "train/return"}
+
+
+@pytest.mark.parametrize("method", config_lib.METHODS)
+def test_each_method_runs_and_logs_the_recovery_metrics(runs, method):
+    rs, m = runs[method]
+    assert RECOVERY_METRICS <= set(m)
+    for k, v in m.items():
+        assert np.all(np.isfinite(v)), (method, k)
+    r = _tiny(method).retrain
+    assert ("retrain/aux_reward" in m) == r.uses_aux_reward
+    assert ("encoder/loss" in m) == r.uses_aux_reward
+    assert ("sac/kl_to_pretrained" in m) == r.uses_kl
+    if r.uses_aux_reward:
+        assert np.all(m["retrain/aux_reward"] >= 0)
+        assert np.all(m["retrain/aux_reward"] <= r.max_aux_reward)
+        # Every stored transition carries its return label; the range covers anchors and data.
+        z = rs.buffer.data.return_to_go[: int(rs.buffer.size)]
+        assert np.any(z != 0)
+        assert rs.retrain.return_range.r_min <= z.min() and z.max() <= rs.retrain.return_range.r_max
+
+
+def test_pi_pre_stays_frozen_while_the_policy_moves(runs):
+    cfg = _tiny("srlar")
+    pre = _pi_pre(cfg)
+    rs, _ = runs["srlar"]
+    jax.tree.map(np.testing.assert_array_equal, rs.sac.reference_policy_params, pre["policy_params"])
+    moved = jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(a - b).max(), rs.sac.policy_params,
+                                         pre["policy_params"]))
+    assert max(moved) > 0
+
+
+def test_recover_phase_needs_pi_pre():
+    with pytest.raises(ValueError, match="initial_networks"):
+        train.make_trainer(_tiny("sac"))
+
+
+@pytest.mark.parametrize("field,value", [("method", "dqn"), ("num_positive_bins", 10),
+                                         ("num_bins", 0), ("kl_beta", -1.0),
+                                         ("max_aux_reward", 0.0)])
+def test_invalid_retrain_config_names_the_field(field, value):
+    with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
+        dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
+            config_lib.RetrainConfig(), **{field: value}))
