@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import functools
 from typing import Any, Callable, NamedTuple
 
 import jax

@@ -1,7 +1,6 @@
 """The shipped training-phase policies load into the default networks and act sensibly."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

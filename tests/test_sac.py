@@ -1,11 +1,9 @@
 """SAC math and probe tasks with known values."""
 
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from srlar_jax import networks
 from srlar_jax.replay import Transition
