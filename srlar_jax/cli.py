@@ -219,6 +219,14 @@ def _main(argv=None) -> int:
             writer.writerows(rows)
             f.flush()
             os.fsync(f.fileno())
+            bad = [k.split("/", 1)[1] for k, v in m.items()
+                   if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
+            if bad:
+                good = sorted(ckpt_dir.glob("chunk_*"))
+                print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
+                      f"{steps}); stopped. Last good checkpoint: "
+                      f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
+                return 3
             checkpoint.save_pytree(ckpt_dir / f"chunk_{c + 1:05d}", rs.sac)
             old = sorted(ckpt_dir.glob("chunk_*"))[:-args.keep_checkpoints]
             for p in old:

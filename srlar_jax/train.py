@@ -71,6 +71,11 @@ class Trainer(NamedTuple):
     retrainer: retrain.Retrainer | None
 
 
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)])
+                   ).astype(jnp.float32)
+
+
 def _flatten_time(x):
     return x.reshape((-1,) + x.shape[2:])
 
@@ -259,6 +264,14 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
             "train/returned_fraction": fin["returned"] / n_ep,
         })
         metrics.update(evaluate(rs.sac, k_eval))
+        # NaN / inf guard, checked on the device: a flag per quantity, read by the host once
+        # per chunk with the other metrics (no sync per step).
+        metrics.update({
+            "nonfinite/networks": 1.0 - _all_finite((rs.sac.policy_params, rs.sac.q_params,
+                                                     rs.sac.log_alpha)),
+            "nonfinite/losses": 1.0 - _all_finite(sac_m),
+            "nonfinite/eval_return": 1.0 - _all_finite(metrics["eval/return"]),
+        })
         return rs, metrics
 
     return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer)

@@ -151,3 +151,20 @@ def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
     for k in ("eval/return", "eval/returned_fraction", "eval/steps_to_return",
               "eval/return_ratio_to_pretrained", "retrain/aux_reward", "sac/kl_to_pretrained"):
         assert k in rows[-1], k
+
+
+def test_cli_stops_on_non_finite_values_and_keeps_the_last_good_checkpoint(tmp_path):
+    # A learning rate of 1e30 blows the networks up within the first chunk.
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+             "--total-env-steps", "400", "--min-replay-size", "64", "--num-evals", "2",
+             "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32",
+             "--sac.learning-rate", "1e30", "--run-dir", str(run))
+    assert r.returncode == 3, r.stdout + r.stderr
+    err = r.stderr.splitlines()[-1]
+    assert err.startswith("error: non-finite") and "networks" in err
+    assert "in chunk 1 (by env step" in err
+    assert "none (the first chunk failed)" in r.stderr
+    assert not list((run / "checkpoints").iterdir())
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert float(rows[0]["nonfinite/networks"]) == 1.0
