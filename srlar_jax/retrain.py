@@ -62,7 +62,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC) -> Ret
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
 
     def normalize(sac_state, obs):
-        return sac_state.normalizer.normalize(obs) if config.sac.normalize_observations else obs
+        return sac.normalize(sac_state.normalizer, obs)
 
     def bootstrap_value(sac_state, next_obs):
         """V(s') ~ min_i Q_target_i(s', tanh(mean pi(s'))): the value a chunk's return is

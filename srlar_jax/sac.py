@@ -86,6 +86,7 @@ class SAC(NamedTuple):
     init: Callable[[jax.Array], SACState]
     update: Callable[[SACState, Transition, jax.Array], tuple[SACState, dict]]
     policy: Callable  # (policy_params, normalizer, obs, key, deterministic) -> action
+    normalize: Callable  # (normalizer, obs) -> what the networks see
     losses: "Losses"
     actor: networks.Actor
     critic: networks.TwinCritic
@@ -165,13 +166,15 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
                         alpha_opt.init(log_alpha), normalizer, jnp.zeros((), jnp.int32),
                         policy_params, normalizer)
 
-    def normalize(state, obs):
-        return state.normalizer.normalize(obs) if config.normalize_observations else obs
+    def normalize(normalizer, obs):
+        """The networks' input: obs normalised by `normalizer`, if the config says so."""
+        return normalizer.normalize(obs) if config.normalize_observations else obs
 
     def update(state: SACState, batch: Transition, key) -> tuple[SACState, dict]:
         """One gradient step of critic, actor and temperature, then the target update."""
         k_q, k_pi, k_alpha = jax.random.split(key, 3)
-        obs, next_obs = normalize(state, batch.obs), normalize(state, batch.next_obs)
+        obs = normalize(state.normalizer, batch.obs)
+        next_obs = normalize(state.normalizer, batch.next_obs)
         alpha = jnp.exp(state.log_alpha)
 
         (q_loss, q_aux), q_grads = jax.value_and_grad(losses.critic, has_aux=True)(
@@ -182,8 +185,7 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
 
         reference = None
         if config.kl_beta > 0:
-            ref_obs = (state.reference_normalizer.normalize(batch.obs)
-                       if config.normalize_observations else batch.obs)
+            ref_obs = normalize(state.reference_normalizer, batch.obs)
             reference = jax.lax.stop_gradient(actor.apply(state.reference_policy_params, ref_obs))
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
             state.policy_params, q_params, alpha, obs, k_pi, reference)
@@ -209,11 +211,9 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
 
     def policy(policy_params, normalizer, obs, key=None, deterministic=False):
         """Action for `obs`: tanh(mean) if deterministic, else a tanh-Gaussian sample."""
-        if config.normalize_observations:
-            obs = normalizer.normalize(obs)
-        mean, log_std = actor.apply(policy_params, obs)
+        mean, log_std = actor.apply(policy_params, normalize(normalizer, obs))
         if deterministic:
             return jnp.tanh(mean)
         return networks.sample_tanh_gaussian(key, mean, log_std)[0]
 
-    return SAC(init, update, policy, losses, actor, critic, config)
+    return SAC(init, update, policy, normalize, losses, actor, critic, config)
