@@ -100,15 +100,21 @@ def restore_pytree(path, target: Any) -> Any:
 PRETRAINED = pathlib.Path(__file__).parent / "assets" / "pretrained"
 
 
+PRETRAINED_FIELDS = ("policy_params", "q_params", "target_q_params", "log_alpha", "normalizer")
+
+
+def pretrained_networks(sac_state) -> dict:
+    """The part of a `SACState` a pretrained checkpoint holds: networks and normaliser, no
+    optimiser state."""
+    return {k: getattr(sac_state, k) for k in PRETRAINED_FIELDS}
+
+
 def pretrained_target(obs_size: int, action_size: int, sac_config) -> dict:
     """The abstract tree of a pretrained checkpoint for networks of `sac_config`."""
     from srlar_jax.sac import make_sac
 
-    state = jax.eval_shape(make_sac(obs_size, action_size, sac_config).init,
-                           jax.random.PRNGKey(0))
-    return {"policy_params": state.policy_params, "q_params": state.q_params,
-            "target_q_params": state.target_q_params, "log_alpha": state.log_alpha,
-            "normalizer": state.normalizer}
+    return pretrained_networks(jax.eval_shape(make_sac(obs_size, action_size, sac_config).init,
+                                              jax.random.PRNGKey(0)))
 
 
 def load_pretrained_dir(path, env_name: str, obs_size: int, action_size: int,

@@ -97,12 +97,9 @@ def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
 def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict) -> None:
     """Writes one seed's networks and normaliser (no optimiser state) as a small checkpoint,
     with `meta` (env, returns, the command that made it) in pretrained.json beside it."""
-    one = jax.tree.map(lambda x: x[seed_index], sac_state)
-    tree = {"policy_params": one.policy_params, "q_params": one.q_params,
-            "target_q_params": one.target_q_params, "log_alpha": one.log_alpha,
-            "normalizer": one.normalizer}
+    one = jax.tree.map(lambda x: x[seed_index], checkpoint.pretrained_networks(sac_state))
     path.mkdir(parents=True, exist_ok=True)
-    checkpoint.save_pytree(path / "params", tree)
+    checkpoint.save_pytree(path / "params", one)
     checkpoint.write_json(path / "pretrained.json", meta)
 
 

@@ -30,8 +30,7 @@ def _pi_pre(cfg):
     obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
     from srlar_jax.sac import make_sac
     state = make_sac(obs, env.action_size, cfg.sac).init(jax.random.PRNGKey(42))
-    target = checkpoint.pretrained_target(obs, env.action_size, cfg.sac)
-    return {k: getattr(state, k) for k in target}
+    return checkpoint.pretrained_networks(state)
 
 
 @pytest.fixture(scope="module")
