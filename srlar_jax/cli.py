@@ -105,7 +105,7 @@ def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict
 
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
-    obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    obs_size = env.observation_size
     path = checkpoint.PRETRAINED / cfg.env if source == "shipped" else pathlib.Path(source)
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
     what = "pi_pre" if cfg.phase == "recover" else "warm start"

@@ -162,6 +162,14 @@ class RecoveryEnv(PipelineEnv):
         raise NotImplementedError
 
     # --- shared machinery ---
+    @property
+    def observation_size(self) -> int:
+        """Observation length, from the shapes of a traced reset (Brax's property runs a reset
+        eagerly, op by op, which is slow with MJX)."""
+        if not hasattr(self, "_obs_size"):
+            self._obs_size = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+        return self._obs_size
+
     def forward_velocity(self, ps0, ps):
         return (ps.x.pos[0, 0] - ps0.x.pos[0, 0]) / self.dt
 

@@ -87,7 +87,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
     states start fresh and the buffer is prefilled with random actions as in a new run."""
     env = envs.make(config.env, config.phase, config.episode_length)
-    obs_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    obs_size = env.observation_size
     recover = config.phase == "recover"
     if recover and initial_networks is None:
         raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "

@@ -10,7 +10,7 @@ from srlar_jax.sac import SACConfig, make_sac
 
 def _sizes(name):
     env = envs.make(name, "train")
-    return env, jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1], env.action_size
+    return env, env.observation_size, env.action_size
 
 
 @pytest.mark.parametrize("name", envs.TASKS)

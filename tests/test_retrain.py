@@ -27,7 +27,7 @@ def _tiny(method):
 def _pi_pre(cfg):
     # A stand-in pi_pre of the tiny widths (the shipped policies are 256x256).
     env = envs.make(cfg.env, "train", cfg.episode_length)
-    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    obs = env.observation_size
     from srlar_jax.sac import make_sac
     state = make_sac(obs, env.action_size, cfg.sac).init(jax.random.PRNGKey(42))
     return checkpoint.pretrained_networks(state)
