@@ -32,6 +32,8 @@ from brax import base
 from brax.envs.base import PipelineEnv, State
 from brax.io import mjcf
 
+from srlar_jax.replay import Transition
+
 ASSETS = pathlib.Path(__file__).parent / "assets"
 TASKS = ("ant", "halfcheetah", "hopper", "walker2d")
 PHASES = ("train", "recover")
@@ -351,6 +353,15 @@ def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH) 
     if name not in _REGISTRY:
         raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(TASKS)}")
     return _REGISTRY[name](phase=phase, episode_length=episode_length)
+
+
+def transition(state: State, action: jax.Array, next_state: State) -> Transition:
+    """The transition state --action--> next_state as the buffer stores it (next_state's true
+    observation, before any reset; return_to_go left at 0 for a labeller to fill)."""
+    return Transition(obs=state.obs, action=action, reward=next_state.reward,
+                      next_obs=next_state.obs, termination=next_state.info["termination"],
+                      truncation=next_state.info["truncation"], ood=next_state.metrics["ood"],
+                      return_to_go=jnp.zeros_like(next_state.reward))
 
 
 def reset_where_done(done: jax.Array, start: State, state: State) -> State:

@@ -41,6 +41,11 @@ class Transition:
     return_to_go: jax.Array
 
 
+def flatten_time(tree: Any) -> Any:
+    """(T, n_envs, ...) -> (T * n_envs, ...) on every leaf: a collected chunk as buffer rows."""
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+
 @struct.dataclass
 class BufferState:
     data: Any  # pytree, every leaf with a leading `capacity` axis

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from srlar_jax import abstraction, aux_reward, envs, networks
+from srlar_jax import abstraction, aux_reward, envs, networks, replay
 from srlar_jax.config import Config
 from srlar_jax.replay import Transition
 from srlar_jax.sac import SAC, SACState
@@ -86,14 +86,11 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC) -> Ret
         def one(state, k):
             a = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k)
             n = jax.vmap(train_env.step)(state, a)
-            tr = Transition(state.obs, a, n.reward, n.obs, n.info["termination"],
-                            n.info["truncation"], n.metrics["ood"], jnp.zeros_like(n.reward))
-            return envs.reset_where_done(n.done > 0, start, n), tr
+            return envs.reset_where_done(n.done > 0, start, n), envs.transition(state, a, n)
 
         _, trs = jax.lax.scan(one, start, jax.random.split(k_roll, r.anchor_steps))
-        trs = label_returns(sac_state, trs)
-        flat = lambda x: x.reshape((-1,) + x.shape[2:])
-        return AnchorSet(flat(trs.obs), flat(trs.action), flat(trs.return_to_go))
+        trs = replay.flatten_time(label_returns(sac_state, trs))
+        return AnchorSet(trs.obs, trs.action, trs.return_to_go)
 
     def init(sac_state: SACState, key) -> RetrainState:
         k_anchor, k_enc, k_disc = jax.random.split(key, 3)

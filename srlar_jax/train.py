@@ -25,7 +25,7 @@ from flax import struct
 
 from srlar_jax import envs, retrain
 from srlar_jax.config import Config
-from srlar_jax.replay import BufferState, ReplayBuffer, Transition
+from srlar_jax.replay import BufferState, ReplayBuffer, Transition, flatten_time
 from srlar_jax.sac import SAC, SACState, make_sac
 
 # Python-side trace counts of the compiled functions: a test checks that a chunk is traced
@@ -76,10 +76,6 @@ def _all_finite(tree) -> jax.Array:
                    ).astype(jnp.float32)
 
 
-def _flatten_time(x):
-    return x.reshape((-1,) + x.shape[2:])
-
-
 def make_trainer(config: Config, initial_networks: dict | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
 
@@ -110,10 +106,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         """Steps all envs, records transitions with the true next obs, resets finished envs to
         their start state and returns the finished episodes' sums."""
         nstate = v_step(env_state, action)
-        tr = Transition(
-            obs=env_state.obs, action=action, reward=nstate.reward, next_obs=nstate.obs,
-            termination=nstate.info["termination"], truncation=nstate.info["truncation"],
-            ood=nstate.metrics["ood"], return_to_go=jnp.zeros_like(nstate.reward))
+        tr = envs.transition(env_state, action, nstate)
         ep = EpisodeStats(episodes.ret + nstate.reward,
                           episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
         done = nstate.done > 0
@@ -146,7 +139,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         if label_returns:
             trs = retrainer.label_returns(sac_state, trs)
             rstate = retrainer.observe_returns(rstate, trs)
-        trs = jax.tree.map(_flatten_time, trs)
+        trs = flatten_time(trs)
         if config.sac.normalize_observations:
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
         return sac_state, rstate, buffer.add(buf, trs)
