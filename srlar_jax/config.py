@@ -160,15 +160,33 @@ def _require(ok: bool, field: str, message: str):
         raise ConfigError(field, message)
 
 
+def _require_ints(obj, names, prefix=""):
+    for name in names:
+        v = getattr(obj, name)
+        _require(isinstance(v, int) and v >= 1, prefix + name, f"must be an integer >= 1, got {v!r}")
+
+
+def _require_finite(obj, names, prefix="", allow_zero=False):
+    for name in names:
+        v = getattr(obj, name)
+        ok = (v >= 0 if allow_zero else v > 0) and math.isfinite(v)
+        _require(ok, prefix + name, f"must be finite and {'>=' if allow_zero else '>'} 0, got {v}")
+
+
+def _require_widths(obj, names, prefix=""):
+    for name in names:
+        v = getattr(obj, name)
+        _require(len(v) >= 1 and all(isinstance(h, int) and h >= 1 for h in v), prefix + name,
+                 f"must be one or more positive widths, got {v!r}")
+
+
 def validate(c: Config) -> None:
     """Raises `ConfigError` naming the first invalid field and its allowed range."""
     _require(c.env in envs.TASKS, "env", f"unknown env {c.env!r}; known envs: {', '.join(envs.TASKS)}")
     _require(c.phase in envs.PHASES, "phase", f"must be one of {', '.join(envs.PHASES)}, got {c.phase!r}")
-    for name in ("num_envs", "num_seeds", "total_env_steps", "episode_length", "unroll_length",
-                 "grad_updates_per_iteration", "batch_size", "buffer_size", "num_evals",
-                 "num_eval_envs"):
-        v = getattr(c, name)
-        _require(isinstance(v, int) and v >= 1, name, f"must be an integer >= 1, got {v!r}")
+    _require_ints(c, ("num_envs", "num_seeds", "total_env_steps", "episode_length",
+                      "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",
+                      "num_evals", "num_eval_envs"))
     _require(c.min_replay_size >= 0, "min_replay_size", f"must be >= 0, got {c.min_replay_size}")
     _require(c.batch_size <= c.buffer_size, "batch_size",
              f"must be <= buffer_size ({c.buffer_size}), got {c.batch_size}")
@@ -181,33 +199,23 @@ def validate(c: Config) -> None:
     _require(c.num_envs % n_dev == 0, "num_envs",
              f"must be a multiple of the {n_dev} local devices, got {c.num_envs}")
     s = c.sac
-    for name in ("learning_rate", "alpha_learning_rate", "init_alpha"):
-        v = getattr(s, name)
-        _require(v > 0 and math.isfinite(v), f"sac.{name}", f"must be finite and > 0, got {v}")
+    _require_finite(s, ("learning_rate", "alpha_learning_rate", "init_alpha"), "sac.")
     _require(0.0 < s.discount <= 1.0, "sac.discount", f"must be in (0, 1], got {s.discount}")
     _require(0.0 < s.tau <= 1.0, "sac.tau", f"must be in (0, 1], got {s.tau}")
     _require(s.reward_scaling > 0, "sac.reward_scaling", f"must be > 0, got {s.reward_scaling}")
     _require(s.log_std_min < s.log_std_max, "sac.log_std_min",
              f"must be < log_std_max ({s.log_std_max}), got {s.log_std_min}")
-    for name in ("policy_hidden", "critic_hidden"):
-        v = getattr(s, name)
-        _require(len(v) >= 1 and all(isinstance(h, int) and h >= 1 for h in v), f"sac.{name}",
-                 f"must be one or more positive widths, got {v!r}")
+    _require_widths(s, ("policy_hidden", "critic_hidden"), "sac.")
     _require(s.kl_beta == 0.0, "sac.kl_beta",
              "is set by the trainer from retrain.kl_beta and the method; leave it at 0")
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
-    for name in ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"):
-        v = getattr(r, name)
-        _require(isinstance(v, int) and v >= 1, f"retrain.{name}", f"must be an integer >= 1, got {v!r}")
+    _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"),
+                  "retrain.")
     _require(1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
-    for name in ("kl_beta", "aux_alpha", "lambda1", "lambda2"):
-        v = getattr(r, name)
-        _require(v >= 0 and math.isfinite(v), f"retrain.{name}", f"must be finite and >= 0, got {v}")
-    for name in ("max_aux_reward", "encoder_learning_rate"):
-        v = getattr(r, name)
-        _require(v > 0 and math.isfinite(v), f"retrain.{name}", f"must be finite and > 0, got {v}")
+    _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
+    _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
              f"must be ood or everywhere, got {r.aux_reward_where!r}")
     _require(r.distance in ("euclidean", "cosine"), "retrain.distance",
