@@ -216,6 +216,7 @@ def validate(c: Config) -> None:
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
     _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
+    _require_widths(r, ("encoder_hidden", "discriminator_hidden"), "retrain.")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
              f"must be ood or everywhere, got {r.aux_reward_where!r}")
     _require(r.distance in ("euclidean", "cosine"), "retrain.distance",
