@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Retrain one task from its shipped pi_pre with several methods, one after another on one GPU
+# (never side by side: time-slicing one card distorts every run's throughput), on the same
+# seeds. Each run's directory (checkpoints left out) is packed into $OUT/<env>-<method>.tar.gz.
+#
+#   experiments/retrain_methods.sh ENV TIME_LIMIT_S METHOD [METHOD ...] -- [extra CLI flags]
+#
+# e.g. experiments/retrain_methods.sh ant 240 srlar sac -- --num-seeds 2 --total-env-steps 5000000
+set -euo pipefail
+env=$1; limit=$2; shift 2
+methods=()
+while [[ $# -gt 0 && $1 != "--" ]]; do methods+=("$1"); shift; done
+[[ $# -gt 0 ]] && shift
+out=${OUT:-runs}
+mkdir -p runs "$out"
+for m in "${methods[@]}"; do
+  dir=runs/$env-$m
+  python -m srlar_jax.train --env "$env" --phase recover --size full --retrain.method "$m" \
+    --time-limit "$limit" --keep-checkpoints 1 --run-dir "$dir" --overwrite "$@" \
+    2>&1 | grep -v -E "UserWarning|warnings.warn|Failed to import" | tee "$dir.log" || true
+  cp "$dir.log" "$dir/" 2>/dev/null || true
+  tar -czf "$out/$env-$m.tar.gz" --exclude=checkpoints -C runs "$env-$m"
+done
