@@ -47,6 +47,13 @@ class RetrainConfig:
     """pi_pre: "shipped" (the policy shipped for --env) or a run's pretrained/ directory."""
     kl_beta: float = 0.1
     """beta of Eq. 3 (srlar, kl_only)."""
+    kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
+    """States whose KL to pi_pre enters the actor loss. The paper does not say. Default: the
+    in-distribution states of the batch only, where pi_pre is the policy to keep. Out of
+    distribution pi_pre extrapolates: the shipped Ant's, flipped, has saturated pre-tanh means
+    and log-stds near -19, and holding pi there kept its entropy at about -137 (target -8),
+    so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
+    experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max]."""
     num_positive_bins: int = 2
@@ -217,6 +224,10 @@ def validate(c: Config) -> None:
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
     _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
     _require_widths(r, ("encoder_hidden", "discriminator_hidden"), "retrain.")
+    _require(r.kl_where in ("in_distribution", "everywhere"), "retrain.kl_where",
+             f"must be in_distribution or everywhere, got {r.kl_where!r}")
+    _require(s.kl_where == "in_distribution", "sac.kl_where",
+             "is set by the trainer from retrain.kl_where; leave it at in_distribution")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
              f"must be ood or everywhere, got {r.aux_reward_where!r}")
     _require(r.distance in ("euclidean", "cosine"), "retrain.distance",

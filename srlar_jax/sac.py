@@ -13,7 +13,7 @@ and is usable from any JAX code: build it with `make_sac(obs_size, action_size, 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Callable, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +57,8 @@ class SACConfig:
     kl_beta: float = 0.0
     """beta of SRL-AR's Eq. 3: weight of KL(pi(.|s) || pi_pre(.|s)) in the actor loss, pi_pre
     being the frozen reference policy in the state; 0 switches the term off."""
+    kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
+    """Which batch states the KL term averages over: those with `ood == 0`, or all."""
     kl_log_std_floor: float = -5.0
     """The KL of Eq. 3 is computed with both log-stds floored here. Out of distribution a
     pretrained policy can be near-deterministic (measured on the shipped Ant, flipped:
@@ -122,15 +124,17 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
 
     def actor_loss(policy_params, q_params, alpha, obs, key, reference=None):
         """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
-        beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std) of pi_pre."""
+        beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std, weight):
+        pi_pre's distribution per state and the state's weight in the KL's mean."""
         mean, log_std = dist(policy_params, obs)
         action, logp = networks.sample_tanh_gaussian(key, mean, log_std)
         q = jnp.min(critic.apply(q_params, obs, action), axis=-1)
         loss, aux = jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
         if reference is not None:
             floor = lambda ls: jnp.maximum(ls, config.kl_log_std_floor)
-            ref_mean, ref_log_std = reference
-            kl = jnp.mean(networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std)))
+            ref_mean, ref_log_std, weight = reference
+            kl_s = networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std))
+            kl = jnp.sum(weight * kl_s) / jnp.maximum(jnp.sum(weight), 1.0)
             loss, aux = loss + config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
         return loss, aux
 
@@ -186,7 +190,10 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         reference = None
         if config.kl_beta > 0:
             ref_obs = normalize(state.reference_normalizer, batch.obs)
-            reference = jax.lax.stop_gradient(actor.apply(state.reference_policy_params, ref_obs))
+            weight = (1.0 - batch.ood if config.kl_where == "in_distribution"
+                      else jnp.ones_like(batch.ood))
+            reference = jax.lax.stop_gradient(
+                (*actor.apply(state.reference_policy_params, ref_obs), weight))
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
             state.policy_params, q_params, alpha, obs, k_pi, reference)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)

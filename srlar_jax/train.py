@@ -89,7 +89,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "
                          "networks as initial_networks (see checkpoint.load_pretrained)")
     kl_beta = config.retrain.kl_beta if recover and config.retrain.uses_kl else 0.0
-    sac = make_sac(obs_size, env.action_size, dataclasses.replace(config.sac, kl_beta=kl_beta))
+    sac = make_sac(obs_size, env.action_size, dataclasses.replace(config.sac, kl_beta=kl_beta,
+                                                                  kl_where=config.retrain.kl_where))
     retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
                                         sac) if recover else None)
     label_returns = recover and config.retrain.uses_aux_reward

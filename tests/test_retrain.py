@@ -83,7 +83,7 @@ def test_recover_phase_needs_pi_pre():
 @pytest.mark.parametrize("field,value", [("method", "dqn"), ("num_positive_bins", 10),
                                          ("num_bins", 0), ("kl_beta", -1.0),
                                          ("max_aux_reward", 0.0), ("encoder_hidden", (0,)),
-                                         ("discriminator_hidden", ())])
+                                         ("discriminator_hidden", ()), ("kl_where", "ood")])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(

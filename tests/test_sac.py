@@ -160,3 +160,29 @@ def test_kl_term_pulls_the_policy_to_the_reference():
     # With itself as the reference the term is exactly 0.
     same = state.replace(reference_policy_params=state.policy_params)
     assert float(sac.update(same, batch, jax.random.PRNGKey(5))[1]["kl_to_pretrained"]) == 0.0
+
+
+def test_kl_term_averages_over_in_distribution_states_only_by_default():
+    # The logged KL is the mean over rows with ood == 0 (a plain NumPy reference), all rows
+    # with kl_where="everywhere", and 0 when every row is OOD.
+    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
+                kl_beta=1.0)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
+    ood = (jnp.arange(32) % 3 == 0).astype(jnp.float32)
+    batch = Transition(obs, jnp.zeros((32, 1)), jnp.zeros(32), obs, jnp.zeros(32), jnp.zeros(32),
+                       ood, jnp.zeros(32))
+    for where in ("in_distribution", "everywhere"):
+        sac = make_sac(2, 1, SACConfig(kl_where=where, **base))
+        state = sac.init(jax.random.PRNGKey(0))
+        ref = sac.init(jax.random.PRNGKey(1)).policy_params
+        state = state.replace(reference_policy_params=ref)
+        per_state = np.asarray(networks.gaussian_kl(*sac.actor.apply(state.policy_params, obs),
+                                                    *sac.actor.apply(ref, obs)))
+        keep = np.asarray(ood) == 0 if where == "in_distribution" else np.ones(32, bool)
+        _, m = sac.update(state, batch, jax.random.PRNGKey(3))
+        np.testing.assert_allclose(m["kl_to_pretrained"], per_state[keep].mean(), rtol=1e-5)
+        _, m = sac.update(state, batch.replace(ood=jnp.ones(32)), jax.random.PRNGKey(3))
+        if where == "in_distribution":
+            assert float(m["kl_to_pretrained"]) == 0.0
+        else:
+            np.testing.assert_allclose(m["kl_to_pretrained"], per_state.mean(), rtol=1e-5)
