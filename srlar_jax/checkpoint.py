@@ -142,3 +142,24 @@ def load_pretrained(env_name: str, obs_size: int, action_size: int, sac_config,
         raise CheckpointError(f"no pretrained policy for {env_name!r} under {root}; "
                               f"shipped: {', '.join(known) or 'none'}")
     return load_pretrained_dir(root / env_name, env_name, obs_size, action_size, sac_config)
+
+
+def shipped_dir(env_name: str, method: str = "srlar", root=PRETRAINED) -> pathlib.Path:
+    """Where the policy shipped for `env_name` lives: SAC's training phase for every method but
+    SeRO, whose dropout actor is trained apart (`<env>-sero`)."""
+    return pathlib.Path(root) / (f"{env_name}-sero" if method == "sero" else env_name)
+
+
+def sero_variance_max(meta: dict, path, sac_config) -> list[float]:
+    """SeRO's frozen m_j from a pretrained.json, checked against the actor's last hidden width."""
+    vm = meta.get("sero_variance_max")
+    width = sac_config.policy_hidden[-1]
+    if vm is None:
+        raise CheckpointError(
+            f"{path} holds no SeRO variance map (sero_variance_max in pretrained.json): it was "
+            "not trained with SeRO's dropout actor; train one with `--phase train "
+            "--retrain.method sero`")
+    if len(vm) != width:
+        raise CheckpointError(f"{path}: sero_variance_max has {len(vm)} entries, the actor's "
+                              f"last hidden layer {width}")
+    return vm

@@ -106,8 +106,17 @@ def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
     obs_size = env.observation_size
-    path = checkpoint.PRETRAINED / cfg.env if source == "shipped" else pathlib.Path(source)
+    sero = cfg.retrain.method == "sero"
+    path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method) if source == "shipped"
+            else pathlib.Path(source))
+    if sero and source == "shipped" and not path.exists():
+        raise checkpoint.CheckpointError(
+            f"no SeRO pretrained policy is shipped for {cfg.env!r} yet (expected {path}); "
+            f"train one with `python -m srlar_jax.train --env {cfg.env} --phase train "
+            "--retrain.method sero` and pass its run_dir/pretrained as --retrain.pretrained")
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
+    if sero:
+        tree["sero_variance_max"] = checkpoint.sero_variance_max(meta, path, cfg.sac)
     what = "pi_pre" if cfg.phase == "recover" else "warm start"
     print(f"  {what} from {path} (normal-env eval return {meta.get('eval/return', float('nan')):.1f} "
           f"after {meta.get('env_steps', 0)} env steps)", flush=True)
@@ -162,7 +171,8 @@ def _main(argv=None) -> int:
         "init_from": args.init_from, "git_revision": _git_revision(), "devices": [str(d) for d in devices],
         "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
-          + (f" / method {cfg.retrain.method}" if cfg.phase == "recover" else "")
+          + (f" / method {cfg.retrain.method}"
+             if cfg.phase == "recover" or cfg.retrain.method == "sero" else "")
           + f" / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
@@ -245,12 +255,14 @@ def _main(argv=None) -> int:
 
     checkpoint.save_pytree(run_dir / "policy", rs.sac)
     best = int(np.argmax(last["eval/return"]))
+    sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(rs.sero.variance_max[best])]}
+                 if rs.sero is not None else {})
     export_pretrained(run_dir / "pretrained", rs.sac, best, {
         "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,
         "device_kind": devices[0].device_kind, "git_revision": _git_revision(),
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
-        "sac": dataclasses.asdict(cfg.sac)})
+        "sac": dataclasses.asdict(cfg.sac), "method": cfg.retrain.method, **sero_meta})
     steady = chunk_times[1:] or chunk_times
     summary = {
         "stopped_by_time_limit": stopped_early, "chunks_completed": len(chunk_times),

@@ -18,8 +18,8 @@ from srlar_jax import envs
 from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
-Method = Literal["srlar", "aux_only", "kl_only", "sac"]
-METHODS = ("srlar", "aux_only", "kl_only", "sac")
+Method = Literal["srlar", "aux_only", "kl_only", "sero", "sac"]
+METHODS = ("srlar", "aux_only", "kl_only", "sero", "sac")
 
 
 class ConfigError(ValueError):
@@ -31,6 +31,30 @@ class ConfigError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
+class SeroConfig:
+    """SeRO (papers/sero-baseline-facts.md), method "sero". Its training phase
+    (`--phase train --retrain.method sero`) trains the dropout actor and records the variance
+    map; its retraining adds c_aux * -u(s') in OOD states and the consolidation term. The
+    coefficients default to Ant's; `preset` sets each task's from the facts page."""
+
+    aux_coef: float = 1.0
+    """c_aux: weight of the uncertainty reward -u(s') in OOD states."""
+    consol_coef: float = 0.1
+    """c_consol: weight of the uncertainty-aware policy consolidation."""
+    dropout: float = 0.1
+    """Dropout after each hidden layer of the actor, when acting and updating."""
+    num_passes: int = 30
+    """Stochastic passes of the actor trunk behind u(s)."""
+    load_critic: bool = False
+    """SeRO retrains with a fresh critic (and temperature); True loads pi_pre's critic too."""
+
+
+# c_aux, c_consol per task, from the official scripts (c_env = 1 everywhere).
+SERO_COEFS = {"halfcheetah": (3.0, 0.5), "hopper": (0.5, 0.5), "walker2d": (1.0, 0.3),
+              "ant": (1.0, 0.1)}
+
+
+@dataclasses.dataclass(frozen=True)
 class RetrainConfig:
     """The retraining phase (phase "recover"): SRL-AR and its ablations, on one code path.
 
@@ -38,6 +62,7 @@ class RetrainConfig:
     | srlar    | yes                | yes                  | yes             |
     | aux_only | yes                | no                   | yes             |
     | kl_only  | no                 | yes                  | no              |
+    | sero     | -u(s') (SeroConfig) | consolidation       | no              |
     | sac      | no (OOD reward 0)  | no                   | no              |
     """
 
@@ -84,6 +109,8 @@ class RetrainConfig:
     """Envs that roll out pi_pre in the normal env to collect the anchor set."""
     anchor_steps: int = 256
     """Steps of that rollout: the anchor set holds anchor_envs * anchor_steps pairs."""
+    sero: SeroConfig = dataclasses.field(default_factory=SeroConfig)
+    """The SeRO baseline's settings (method sero only)."""
 
     @property
     def uses_aux_reward(self) -> bool:
@@ -224,6 +251,14 @@ def validate(c: Config) -> None:
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
     _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
     _require_widths(r, ("encoder_hidden", "discriminator_hidden"), "retrain.")
+    _require_finite(r.sero, ("aux_coef", "consol_coef"), "retrain.sero.", allow_zero=True)
+    _require(0.0 < r.sero.dropout < 1.0, "retrain.sero.dropout",
+             f"must be in (0, 1), got {r.sero.dropout}")
+    _require(isinstance(r.sero.num_passes, int) and r.sero.num_passes >= 2,
+             "retrain.sero.num_passes", f"must be an integer >= 2, got {r.sero.num_passes!r}")
+    _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
+             "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
+             "sero (from retrain.sero); leave them at 0")
     _require(r.kl_where in ("in_distribution", "everywhere"), "retrain.kl_where",
              f"must be in_distribution or everywhere, got {r.kl_where!r}")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
@@ -280,6 +315,10 @@ def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str =
     sac_fields = {} if size == "full" or phase == "recover" else dict(_DEMO_SAC)
     if phase == "recover":
         fields.update(_RECOVER_FULL if size == "full" else _RECOVER_DEMO)
+    aux, consol = SERO_COEFS[env]
+    retrain = fields.get("retrain", RetrainConfig())
+    fields["retrain"] = dataclasses.replace(retrain, sero=dataclasses.replace(
+        retrain.sero, aux_coef=aux, consol_coef=consol))
     sac = overrides.pop("sac", None)
     fields.update(overrides)
     return Config(env=env, phase=phase, sac=sac or SACConfig(**sac_fields), **fields)

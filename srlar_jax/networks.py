@@ -18,29 +18,42 @@ LOG_2 = 0.6931471805599453
 
 
 class MLP(nn.Module):
+    """ReLU MLP. With `dropout_rate` > 0 (SeRO's actor), dropout follows every hidden layer and
+    is active unless `deterministic`; the parameter tree does not depend on it."""
+
     hidden: Sequence[int]
     out: int
+    dropout_rate: float = 0.0
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, deterministic: bool = True, return_features: bool = False):
         for h in self.hidden:
             x = nn.relu(nn.Dense(h)(x))
-        return nn.Dense(self.out)(x)
+            if self.dropout_rate > 0:
+                x = nn.Dropout(self.dropout_rate, deterministic=deterministic)(x)
+        y = nn.Dense(self.out)(x)
+        return (y, x) if return_features else y
 
 
 class Actor(nn.Module):
-    """Gaussian policy head: returns (mean, log_std), log_std clipped to [min, max]."""
+    """Gaussian policy head: returns (mean, log_std), log_std clipped to [min, max]; with
+    `return_features`, also the last hidden layer's output (after its dropout), which SeRO's
+    uncertainty is computed from. Dropout needs an rng named "dropout" when not
+    `deterministic`."""
 
     action_size: int
     hidden: Sequence[int] = (256, 256)
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    dropout_rate: float = 0.0
 
     @nn.compact
-    def __call__(self, obs):
-        out = MLP(self.hidden, 2 * self.action_size)(obs)
+    def __call__(self, obs, deterministic: bool = True, return_features: bool = False):
+        out, features = MLP(self.hidden, 2 * self.action_size, self.dropout_rate)(
+            obs, deterministic, return_features=True)
         mean, log_std = jnp.split(out, 2, axis=-1)
-        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        log_std = jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        return (mean, log_std, features) if return_features else (mean, log_std)
 
 
 class TwinCritic(nn.Module):
@@ -74,6 +87,12 @@ def sample_tanh_gaussian(key, mean, log_std):
     """(action, log_prob) of a = tanh(u), u ~ N(mean, std^2), by the change of variables."""
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
     return jnp.tanh(u), gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+
+
+def tanh_gaussian_log_prob(u, mean, log_std):
+    """log-density of the action tanh(u) under the tanh-squashed N(mean, std^2), given the
+    pre-tanh value u (SeRO evaluates pi_theta at pi_orig's pre-tanh samples)."""
+    return gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
 
 
 def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q):

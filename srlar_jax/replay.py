@@ -28,7 +28,8 @@ class Transition:
     episode: bootstrap from ``next_obs``) are kept apart. ``next_obs`` is the true next
     observation, before any reset. ``ood`` says whether the next state is out of the
     training distribution; ``return_to_go`` holds the per-transition return estimate
-    Z^pi(s, a) (DESIGN.md, "Returns and bins"; zeros until the abstraction fills it).
+    Z^pi(s, a) (DESIGN.md, "Returns and bins"; zeros until the abstraction fills it);
+    ``uncertainty`` SeRO's u(s) of ``obs`` (zeros unless the method is sero).
     """
 
     obs: jax.Array
@@ -39,6 +40,7 @@ class Transition:
     truncation: jax.Array
     ood: jax.Array
     return_to_go: jax.Array
+    uncertainty: jax.Array  # SeRO's u(obs) under the frozen original actor; 0 otherwise
 
 
 def flatten_time(tree: Any) -> Any:

@@ -59,6 +59,13 @@ class SACConfig:
     being the frozen reference policy in the state; 0 switches the term off."""
     kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
     """Which batch states the KL term averages over: those with `ood == 0`, or all."""
+    actor_dropout: float = 0.0
+    """Dropout after each hidden layer of the actor, active when acting and updating (SeRO's
+    actor; the trainer sets it from retrain.sero for method sero, 0 otherwise)."""
+    consolidation_coef: float = 0.0
+    """c_consol of SeRO's uncertainty-aware policy consolidation, (1 - u(s)) * (-c_consol *
+    log pi(a_orig | s)) in the actor loss, a_orig ~ the frozen reference policy; 0 switches it
+    off (set by the trainer for method sero)."""
     kl_log_std_floor: float = -5.0
     """The KL of Eq. 3 is computed with both log-stds floored here. Out of distribution a
     pretrained policy can be near-deterministic (measured on the shipped Ant, flipped:
@@ -99,19 +106,31 @@ class Losses(NamedTuple):
     critic: Callable
     actor: Callable
     alpha: Callable
+    dist: Callable  # (policy_params, obs, dropout_key=None) -> (mean, log_std)
 
 
 def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACConfig,
                 target_entropy: float) -> Losses:
     """The three SAC losses as pure functions of (params, ..., batch, key)."""
 
-    def dist(policy_params, obs):
+    dropout = config.actor_dropout > 0
+
+    def dist(policy_params, obs, key=None):
+        """(mean, log_std) of pi(.|obs); a dropout actor draws its masks from `key`."""
+        if dropout and key is not None:
+            return actor.apply(policy_params, obs, deterministic=False, rngs={"dropout": key})
         return actor.apply(policy_params, obs)
+
+    def split(key):
+        """(sampling key, dropout key): the second is None without dropout, so plain SAC's
+        random streams do not depend on the dropout option."""
+        return tuple(jax.random.split(key)) if dropout else (key, None)
 
     def critic_loss(q_params, target_q_params, policy_params, alpha, batch: Transition,
                     obs, next_obs, key):
         """Soft TD error: Q(s,a) vs r*c + gamma (1 - term) (min Q'(s',a') - alpha log pi(a'|s'))."""
-        mean, log_std = dist(policy_params, next_obs)
+        key, k_drop = split(key)
+        mean, log_std = dist(policy_params, next_obs, k_drop)
         next_action, next_logp = networks.sample_tanh_gaussian(key, mean, log_std)
         next_q = jnp.min(critic.apply(target_q_params, next_obs, next_action), axis=-1)
         next_v = next_q - alpha * next_logp
@@ -122,11 +141,15 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
         err = q - target[..., None]
         return 0.5 * jnp.mean(jnp.sum(err**2, axis=-1)), {"q_mean": jnp.mean(q)}
 
-    def actor_loss(policy_params, q_params, alpha, obs, key, reference=None):
+    def actor_loss(policy_params, q_params, alpha, obs, key, reference=None,
+                   consolidation=None):
         """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
         beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std, weight):
-        pi_pre's distribution per state and the state's weight in the KL's mean."""
-        mean, log_std = dist(policy_params, obs)
+        pi_pre's distribution per state and the state's weight in the KL's mean; plus SeRO's
+        E[(1 - u(s)) * -c_consol * log pi(a_orig|s)] when `consolidation` = (pre-tanh a_orig,
+        1 - u(s))."""
+        key, k_drop = split(key)
+        mean, log_std = dist(policy_params, obs, k_drop)
         action, logp = networks.sample_tanh_gaussian(key, mean, log_std)
         q = jnp.min(critic.apply(q_params, obs, action), axis=-1)
         loss, aux = jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
@@ -136,24 +159,33 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
             kl_s = networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std))
             kl = jnp.sum(weight * kl_s) / jnp.maximum(jnp.sum(weight), 1.0)
             loss, aux = loss + config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
+        if consolidation is not None:
+            u_orig, certainty = consolidation
+            nll = -networks.tanh_gaussian_log_prob(u_orig, mean, log_std)
+            upc = jnp.mean(certainty * config.consolidation_coef * nll)
+            loss, aux = loss + upc, {**aux, "consolidation": upc}
         return loss, aux
 
     def alpha_loss(log_alpha, policy_params, obs, key):
         """E[-alpha (log pi(a|s) + target entropy)]: alpha rises while entropy is too low."""
-        mean, log_std = dist(policy_params, obs)
+        key, k_drop = split(key)
+        mean, log_std = dist(policy_params, obs, k_drop)
         _, logp = networks.sample_tanh_gaussian(key, mean, log_std)
         logp = jax.lax.stop_gradient(logp)
         return -jnp.mean(jnp.exp(log_alpha) * (logp + target_entropy)), {}
 
-    return Losses(critic_loss, actor_loss, alpha_loss)
+    return Losses(critic_loss, actor_loss, alpha_loss, dist)
 
 
 def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -> SAC:
     actor = networks.Actor(action_size, tuple(config.policy_hidden), config.log_std_min,
-                           config.log_std_max)
+                           config.log_std_max, config.actor_dropout)
     critic = networks.TwinCritic(tuple(config.critic_hidden))
     target_entropy = -config.target_entropy_scale * action_size
     losses = make_losses(actor, critic, config, target_entropy)
+
+    def split_key(key):
+        return tuple(jax.random.split(key)) if config.actor_dropout > 0 else (key, None)
     policy_opt = optax.adam(config.learning_rate)
     q_opt = optax.adam(config.learning_rate)
     alpha_opt = optax.adam(config.alpha_learning_rate)
@@ -194,8 +226,16 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
                       else jnp.ones_like(batch.ood))
             reference = jax.lax.stop_gradient(
                 (*actor.apply(state.reference_policy_params, ref_obs), weight))
+        consolidation = None
+        if config.consolidation_coef > 0:
+            # a_orig ~ the frozen original policy at s, its dropout active (as SeRO acts).
+            k_pi, k_orig, k_orig_drop = jax.random.split(k_pi, 3)
+            ref_obs = normalize(state.reference_normalizer, batch.obs)
+            o_mean, o_log_std = losses.dist(state.reference_policy_params, ref_obs, k_orig_drop)
+            u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
+            consolidation = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
-            state.policy_params, q_params, alpha, obs, k_pi, reference)
+            state.policy_params, q_params, alpha, obs, k_pi, reference, consolidation)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, pi_updates)
 
@@ -217,8 +257,13 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         return new_state, metrics
 
     def policy(policy_params, normalizer, obs, key=None, deterministic=False):
-        """Action for `obs`: tanh(mean) if deterministic, else a tanh-Gaussian sample."""
-        mean, log_std = actor.apply(policy_params, normalize(normalizer, obs))
+        """Action for `obs`: tanh(mean) if deterministic, else a tanh-Gaussian sample. A dropout
+        actor draws its masks from `key` (given a key, also when deterministic: SeRO acts and
+        evaluates with dropout on)."""
+        k_drop = None
+        if key is not None:
+            key, k_drop = split_key(key)
+        mean, log_std = losses.dist(policy_params, normalize(normalizer, obs), k_drop)
         if deterministic:
             return jnp.tanh(mean)
         return networks.sample_tanh_gaussian(key, mean, log_std)[0]

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
 
-from srlar_jax import envs, retrain
+from srlar_jax import envs, retrain, sero as sero_lib
 from srlar_jax.config import Config
 from srlar_jax.replay import BufferState, ReplayBuffer, Transition, flatten_time
 from srlar_jax.sac import SAC, SACState, make_sac
@@ -58,6 +58,7 @@ class RunState:
     env_steps: jax.Array  # int32: env steps taken so far (prefill included)
     key: jax.Array
     retrain: Any = None  # retrain.RetrainState in phase "recover", else None
+    sero: Any = None  # sero.SeroState for method "sero" (both phases), else None
 
 
 class Trainer(NamedTuple):
@@ -81,16 +82,34 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
 
     `initial_networks` (a tree as `checkpoint.load_pretrained` returns: policy, critics,
     log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
-    states start fresh and the buffer is prefilled with random actions as in a new run."""
+    states start fresh and the buffer is prefilled with random actions as in a new run.
+    Method "sero" retrains as SeRO does: only the policy (and its normaliser) is loaded, unless
+    `retrain.sero.load_critic`, and `initial_networks["sero_variance_max"]` (the training
+    phase's m_j) is required."""
     env = envs.make(config.env, config.phase, config.episode_length)
     obs_size = env.observation_size
     recover = config.phase == "recover"
     if recover and initial_networks is None:
         raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "
                          "networks as initial_networks (see checkpoint.load_pretrained)")
-    kl_beta = config.retrain.kl_beta if recover and config.retrain.uses_kl else 0.0
-    sac = make_sac(obs_size, env.action_size, dataclasses.replace(config.sac, kl_beta=kl_beta,
-                                                                  kl_where=config.retrain.kl_where))
+    r = config.retrain
+    use_sero = r.method == "sero"
+    initial_networks = dict(initial_networks or {}) or None
+    variance_max = initial_networks.pop("sero_variance_max", None) if initial_networks else None
+    if recover and use_sero:
+        if variance_max is None:
+            raise ValueError("method 'sero' retrains a dropout actor trained with "
+                             "`--phase train --retrain.method sero`: initial_networks lacks "
+                             "its 'sero_variance_max'")
+        keep = ["policy_params", "normalizer"] + (
+            ["q_params", "target_q_params"] if r.sero.load_critic else [])
+        initial_networks = {k: initial_networks[k] for k in keep}
+    kl_beta = r.kl_beta if recover and r.uses_kl else 0.0
+    sac = make_sac(obs_size, env.action_size, dataclasses.replace(
+        config.sac, kl_beta=kl_beta, kl_where=r.kl_where,
+        actor_dropout=r.sero.dropout if use_sero else 0.0,
+        consolidation_coef=r.sero.consol_coef if recover and use_sero else 0.0))
+    sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
     retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
                                         sac) if recover else None)
     label_returns = recover and config.retrain.uses_aux_reward
@@ -101,7 +120,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     def example_transition():
         z = jnp.zeros(())
         return Transition(jnp.zeros(obs_size), jnp.zeros(env.action_size), z,
-                          jnp.zeros(obs_size), z, z, z, z)
+                          jnp.zeros(obs_size), z, z, z, z, z)
 
     def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
         """Steps all envs, records transitions with the true next obs, resets finished envs to
@@ -120,6 +139,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         return nstate, ep, tr, finished
 
     def collect(sac_state, env_state, episodes, start, key, random_actions: bool):
+        """`unroll_length` steps of every env, by the policy or uniform random actions."""
         def one(carry, k):
             env_state, episodes = carry
             if random_actions:
@@ -134,16 +154,20 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         (env_state, episodes), (trs, fins) = jax.lax.scan(one, (env_state, episodes), keys)
         return env_state, episodes, trs, jax.tree.map(jnp.sum, fins)
 
-    def store(sac_state, rstate, buf, trs):
-        """Labels a time-major chunk with its returns-to-go (where the method needs them),
-        updates the normaliser and inserts the chunk into the buffer."""
+    def store(sac_state, rstate, sstate, buf, trs, key):
+        """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
+        method needs them), updates the normaliser and inserts the chunk into the buffer."""
+        if use_sero and recover:
+            trs = sero.label(sstate, sac_state, trs, key)
+        elif use_sero:
+            sstate = sero.observe(sstate, sac_state, trs.obs, key)
         if label_returns:
             trs = retrainer.label_returns(sac_state, trs)
             rstate = retrainer.observe_returns(rstate, trs)
         trs = flatten_time(trs)
         if config.sac.normalize_observations:
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
-        return sac_state, rstate, buffer.add(buf, trs)
+        return sac_state, rstate, sstate, buffer.add(buf, trs)
 
     def sgd_step(carry, xs):
         (sac_state, rstate), (batch, key) = carry, xs
@@ -151,6 +175,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
             sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key)
         else:
             sac_state, m = sac.update(sac_state, batch, key)
+        if use_sero and recover:
+            m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
         return (sac_state, rstate), m
 
     def init(key) -> RunState:
@@ -164,23 +190,26 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
                 reference_policy_params=initial_networks["policy_params"],
                 reference_normalizer=initial_networks["normalizer"])
         rstate = retrainer.init(sac_state, k_ret) if recover else None
+        sstate = sero.init(variance_max) if use_sero else None
         start = v_reset(jax.random.split(k_env, n_envs))
         buf = buffer.init(example_transition())
 
         def prefill(carry, k):
-            sac_state, rstate, buf, env_state, episodes = carry
-            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k,
+            sac_state, rstate, sstate, buf, env_state, episodes = carry
+            k_col, k_store = jax.random.split(k)
+            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k_col,
                                                   random_actions=True)
-            sac_state, rstate, buf = store(sac_state, rstate, buf, trs)
-            return (sac_state, rstate, buf, env_state, episodes), None
+            sac_state, rstate, sstate, buf = store(sac_state, rstate, sstate, buf, trs, k_store)
+            return (sac_state, rstate, sstate, buf, env_state, episodes), None
 
-        carry = (sac_state, rstate, buf, start, EpisodeStats.zeros(n_envs))
+        carry = (sac_state, rstate, sstate, buf, start, EpisodeStats.zeros(n_envs))
         n_pre = config.prefill_iterations
         if n_pre:
             carry, _ = jax.lax.scan(prefill, carry, jax.random.split(k_pre, n_pre))
-        sac_state, rstate, buf, env_state, _ = carry
+        sac_state, rstate, sstate, buf, env_state, _ = carry
         steps = jnp.asarray(n_pre * config.steps_per_iteration, jnp.int32)
-        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key, rstate)
+        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key, rstate,
+                        sstate)
 
     def evaluate(sac_state: SACState, key) -> dict:
         """Deterministic-policy episodes from fresh resets; recovery figures included."""
@@ -190,9 +219,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         init = dict(alive=jnp.ones(n, bool), ret=zero, true_ret=zero, length=zero, vel=zero,
                     returned=state.info["returned"] > 0, steps_to_return=zero)
 
-        def one(carry, _):
+        def one(carry, k):
             state, acc = carry
-            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs,
+            # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
+            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k,
                                 deterministic=True)
             nstate = jax.vmap(env.step)(state, action)
             alive = acc["alive"]
@@ -209,7 +239,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
             )
             return (nstate, acc), None
 
-        (_, acc), _ = jax.lax.scan(one, (state, init), None, length=config.episode_length)
+        k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
+        (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
         returned = acc["returned"].astype(jnp.float32)
         return {
             "eval/return": jnp.mean(acc["ret"]),
@@ -224,17 +255,18 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
 
     def iteration(carry, _):
         rs, start = carry
-        key, k_col, k_sample, k_upd = jax.random.split(rs.key, 4)
+        key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
         env_state, episodes, trs, fin = collect(rs.sac, rs.env_state, rs.episodes, start, k_col,
                                                 random_actions=False)
-        sac_state, rstate, buf = store(rs.sac, rs.retrain, rs.buffer, trs)
+        sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
+                                               k_store)
         g, b = config.grad_updates_per_iteration, config.batch_size
         batches = jax.tree.map(lambda x: x.reshape((g, b) + x.shape[1:]),
                                buffer.sample(buf, k_sample, g * b))
         (sac_state, rstate), step_metrics = jax.lax.scan(
             sgd_step, (sac_state, rstate), (batches, jax.random.split(k_upd, g)))
         rs = RunState(sac_state, buf, env_state, episodes,
-                      rs.env_steps + config.steps_per_iteration, key, rstate)
+                      rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         return (rs, start), (jax.tree.map(jnp.mean, step_metrics), fin)
 
     def run_chunk(rs: RunState) -> tuple[RunState, dict]:

@@ -30,7 +30,10 @@ def _pi_pre(cfg):
     obs = env.observation_size
     from srlar_jax.sac import make_sac
     state = make_sac(obs, env.action_size, cfg.sac).init(jax.random.PRNGKey(42))
-    return checkpoint.pretrained_networks(state)
+    nets = checkpoint.pretrained_networks(state)
+    if cfg.retrain.method == "sero":  # a stand-in variance map (test_sero trains a real one)
+        nets["sero_variance_max"] = np.full(cfg.sac.policy_hidden[-1], 0.05, np.float32)
+    return nets
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +59,9 @@ def test_each_method_runs_and_logs_the_recovery_metrics(runs, method):
     assert ("retrain/aux_reward" in m) == r.uses_aux_reward
     assert ("encoder/loss" in m) == r.uses_aux_reward
     assert ("sac/kl_to_pretrained" in m) == r.uses_kl
+    assert ("sac/consolidation" in m) == ("sero/uncertainty" in m) == (method == "sero")
+    if method == "sero":
+        assert np.all((m["sero/uncertainty"] >= 0) & (m["sero/uncertainty"] <= 1))
     if r.uses_aux_reward:
         assert np.all(m["retrain/aux_reward"] >= 0)
         assert np.all(m["retrain/aux_reward"] <= r.max_aux_reward)

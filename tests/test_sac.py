@@ -62,7 +62,7 @@ def _probe_batch(obs, next_obs, reward, termination, n=64, key=None):
     return Transition(obs=jnp.broadcast_to(o, (n,) + o.shape), action=action,
                       reward=f(reward), next_obs=jnp.broadcast_to(jnp.asarray(next_obs, jnp.float32), (n,) + o.shape),
                       termination=f(termination), truncation=f(0.0), ood=f(0.0),
-                      return_to_go=f(0.0))
+                      return_to_go=f(0.0), uncertainty=f(0.0))
 
 
 # Fixed, negligible temperature: the soft value equals the plain value, so the answers below
@@ -132,7 +132,7 @@ def test_probe_actor_finds_the_best_action():
 def test_update_is_pure():
     sac = make_sac(3, 2, SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
     state = sac.init(jax.random.PRNGKey(0))
-    batch = Transition(*(jnp.ones((16,) + s) for s in [(3,), (2,), (), (3,), (), (), (), ()]))
+    batch = Transition(*(jnp.ones((16,) + s) for s in [(3,), (2,), (), (3,), (), (), (), (), ()]))
     s1, m1 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
     s2, m2 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
     jax.tree.map(np.testing.assert_array_equal, s1, s2)
@@ -150,7 +150,7 @@ def test_kl_term_pulls_the_policy_to_the_reference():
     state = state.replace(reference_policy_params=ref)
     obs = jax.random.normal(jax.random.PRNGKey(2), (64, 2))
     batch = Transition(obs, jnp.zeros((64, 1)), jnp.zeros(64), obs, jnp.ones(64), jnp.zeros(64),
-                       jnp.zeros(64), jnp.zeros(64))
+                       jnp.zeros(64), jnp.zeros(64), jnp.zeros(64))
     kl = lambda s: float(jnp.mean(networks.gaussian_kl(*sac.actor.apply(s.policy_params, obs),
                                                        *sac.actor.apply(ref, obs))))
     _, m0 = sac.update(state, batch, jax.random.PRNGKey(3))
@@ -170,7 +170,7 @@ def test_kl_term_averages_over_in_distribution_states_only_by_default():
     obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
     ood = (jnp.arange(32) % 3 == 0).astype(jnp.float32)
     batch = Transition(obs, jnp.zeros((32, 1)), jnp.zeros(32), obs, jnp.zeros(32), jnp.zeros(32),
-                       ood, jnp.zeros(32))
+                       ood, jnp.zeros(32), jnp.zeros(32))
     for where in ("in_distribution", "everywhere"):
         sac = make_sac(2, 1, SACConfig(kl_where=where, **base))
         state = sac.init(jax.random.PRNGKey(0))

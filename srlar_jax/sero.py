@@ -1,0 +1,96 @@
+"""SeRO (Kim et al., IJCAI 2023), the paper's main baseline, on the trainer's code path.
+
+Built from papers/sero-baseline-facts.md:
+
+- The actor has dropout after each hidden layer, on when acting and updating
+  (`SACConfig.actor_dropout`, set by the trainer for method "sero").
+- u(s), MC dropout: `num_passes` stochastic passes of the actor trunk; var_j, the sample
+  variance of hidden unit j of the last hidden layer; v_j = var_j / (m_j + 1e-10) with m_j the
+  running element-wise maximum of var_j over the training phase (frozen for retraining);
+  w_j = v_j / (sum_k v_k + 1e-10); u(s) = clip(sum_j w_j v_j, 0, 1).
+- Retraining: the stored reward is c_env * r + c_aux * (-u(s')) in OOD states, u from the
+  frozen original actor at collection time, and u(s) is stored for the consolidation term
+  (1 - u(s)) * (-c_consol * log pi(a_orig | s)) of the actor loss (`SACConfig.consolidation_coef`).
+
+SeRO's code keeps m_j per call over whatever batch it is given (acting states and replay
+batches); here m_j is the maximum over every state the training phase acts in.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from srlar_jax import networks
+from srlar_jax.config import SeroConfig
+from srlar_jax.replay import Transition
+from srlar_jax.sac import SAC, SACState
+
+# m_j before any state was seen: "very negative", as SeRO initialises it.
+VARIANCE_MAX_INIT = -1e10
+
+
+def feature_variance(actor: networks.Actor, params, obs, key, num_passes: int) -> jax.Array:
+    """(..., hidden) sample variance (ddof 1) of the last hidden layer over `num_passes`
+    dropout passes of the actor at `obs` (already normalised)."""
+
+    def one(k):
+        return actor.apply(params, obs, deterministic=False, return_features=True,
+                           rngs={"dropout": k})[2]
+
+    feats = jax.vmap(one)(jax.random.split(key, num_passes))
+    return jnp.var(feats, axis=0, ddof=1)
+
+
+def uncertainty(var: jax.Array, var_max: jax.Array) -> jax.Array:
+    """u(s) in [0, 1] from per-unit variances `var` (..., hidden) and the frozen maxima."""
+    v = var / (var_max + 1e-10)
+    w = v / (jnp.sum(v, axis=-1, keepdims=True) + 1e-10)
+    return jnp.clip(jnp.sum(w * v, axis=-1), 0.0, 1.0)
+
+
+@struct.dataclass
+class SeroState:
+    variance_max: jax.Array  # (hidden,): m_j
+
+
+class Sero(NamedTuple):
+    init: Callable[[jax.Array | None], SeroState]  # (frozen m_j or None) -> state
+    observe: Callable  # training phase: (sero_state, sac_state, obs, key) -> sero_state
+    label: Callable  # retraining: (sero_state, sac_state, trs, key) -> trs
+    uncertainty: Callable  # (sero_state, params, normalizer, obs, key) -> u
+
+
+def make_sero(config: SeroConfig, sac: SAC) -> Sero:
+    hidden = sac.config.policy_hidden[-1]
+
+    def init(variance_max=None) -> SeroState:
+        vm = (jnp.full((hidden,), VARIANCE_MAX_INIT) if variance_max is None
+              else jnp.asarray(variance_max, jnp.float32))
+        return SeroState(vm)
+
+    def observe(st: SeroState, sac_state: SACState, obs, key) -> SeroState:
+        """m_j <- max(m_j, var_j(s)) over the states the current policy acts in."""
+        o = sac.normalize(sac_state.normalizer, obs.reshape(-1, obs.shape[-1]))
+        var = feature_variance(sac.actor, sac_state.policy_params, o, key, config.num_passes)
+        return st.replace(variance_max=jnp.maximum(st.variance_max, jnp.max(var, axis=0)))
+
+    def u_of(st: SeroState, params, normalizer, obs, key):
+        var = feature_variance(sac.actor, params, sac.normalize(normalizer, obs), key,
+                               config.num_passes)
+        return uncertainty(var, st.variance_max)
+
+    def label(st: SeroState, sac_state: SACState, trs: Transition, key) -> Transition:
+        """u(s) into `uncertainty` and c_aux * -u(s') added to the reward where s' is OOD,
+        both with the frozen original actor (the reference policy)."""
+        k_s, k_next = jax.random.split(key)
+        params, norm = sac_state.reference_policy_params, sac_state.reference_normalizer
+        u_s = u_of(st, params, norm, trs.obs, k_s)
+        u_next = u_of(st, params, norm, trs.next_obs, k_next)
+        reward = trs.reward - config.aux_coef * u_next * trs.ood
+        return trs.replace(reward=reward, uncertainty=u_s)
+
+    return Sero(init, observe, label, u_of)
