@@ -62,20 +62,33 @@ def _path_str(kp) -> str:
     return "/".join(parts)
 
 
+def _saved_shapes(ckptr, path) -> dict[str, tuple]:
+    try:
+        meta = ckptr.metadata(path)
+    except Exception as e:  # orbax raises several types for unreadable dirs
+        raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
+    meta_tree = getattr(meta, "item_metadata", meta)
+    meta_tree = getattr(meta_tree, "tree", meta_tree)
+    return {_path_str(kp): tuple(m.shape) for kp, m in
+            jax.tree_util.tree_flatten_with_path(meta_tree)[0]}
+
+
+def saved_shapes(path) -> dict[str, tuple]:
+    """{"a/b": shape} of every array in the checkpoint at `path`."""
+    path = pathlib.Path(path).absolute()
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    with ocp.StandardCheckpointer() as ckptr:
+        return _saved_shapes(ckptr, path)
+
+
 def restore_pytree(path, target: Any) -> Any:
     """Restores `path` into the structure and shapes of `target` (arrays or ShapeDtypeStructs)."""
     path = pathlib.Path(path).absolute()
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
     with ocp.StandardCheckpointer() as ckptr:
-        try:
-            meta = ckptr.metadata(path)
-        except Exception as e:  # orbax raises several types for unreadable dirs
-            raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
-        meta_tree = getattr(meta, "item_metadata", meta)
-        meta_tree = getattr(meta_tree, "tree", meta_tree)
-        saved = {_path_str(kp): tuple(m.shape) for kp, m in
-                 jax.tree_util.tree_flatten_with_path(meta_tree)[0]}
+        saved = _saved_shapes(ckptr, path)
         wanted = {_path_str(kp): tuple(np.shape(x)) for kp, x in
                   jax.tree_util.tree_flatten_with_path(target)[0]}
         problems = []
@@ -163,3 +176,29 @@ def sero_variance_max(meta: dict, path, sac_config) -> list[float]:
         raise CheckpointError(f"{path}: sero_variance_max has {len(vm)} entries, the actor's "
                               f"last hidden layer {width}")
     return vm
+
+
+ANCHORS = "anchors"  # the anchor set's directory inside a pretrained directory
+
+
+def save_anchor_set(pretrained_dir, anchor_set) -> None:
+    """The anchor set of pi_pre (obs, action, return_to_go), beside its networks."""
+    save_pytree(pathlib.Path(pretrained_dir) / ANCHORS,
+                {"obs": anchor_set.obs, "action": anchor_set.action,
+                 "return_to_go": anchor_set.return_to_go})
+
+
+def load_anchor_set(pretrained_dir, obs_size: int, action_size: int):
+    """The anchor set saved in `pretrained_dir`, or None if it holds none. Refuses one whose
+    observations or actions do not fit the env."""
+    from srlar_jax.retrain import AnchorSet
+
+    path = pathlib.Path(pretrained_dir) / ANCHORS
+    if not path.exists():
+        return None
+    n = saved_shapes(path).get("obs", (0,))[0]
+    target = {"obs": jax.ShapeDtypeStruct((n, obs_size), np.float32),
+              "action": jax.ShapeDtypeStruct((n, action_size), np.float32),
+              "return_to_go": jax.ShapeDtypeStruct((n,), np.float32)}
+    t = restore_pytree(path, target)
+    return AnchorSet(t["obs"], t["action"], t["return_to_go"])

@@ -103,6 +103,20 @@ def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict
     checkpoint.write_json(path / "pretrained.json", meta)
 
 
+def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> int:
+    """Rolls pi_pre (`networks`: one seed's pretrained tree) out in the normal env and saves its
+    anchor set (retrain.anchor_envs x retrain.anchor_steps pairs with returns) into the
+    pretrained directory `path`; returns the number of pairs."""
+    from srlar_jax import retrain, sac as sac_lib
+
+    env = envs.make(cfg.env, "train", cfg.episode_length)
+    sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg.sac)
+    state = sac.init(jax.random.PRNGKey(0)).replace(**networks)
+    anchors = jax.jit(retrain.make_anchor_collector(cfg, env, sac))(state, key)
+    checkpoint.save_anchor_set(path, anchors)
+    return int(anchors.obs.shape[0])
+
+
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
     obs_size = env.observation_size
@@ -117,6 +131,14 @@ def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
     if sero:
         tree["sero_variance_max"] = checkpoint.sero_variance_max(meta, path, cfg.sac)
+    if cfg.phase == "recover" and cfg.retrain.uses_aux_reward:
+        anchors = checkpoint.load_anchor_set(path, obs_size, env.action_size)
+        if anchors is None:
+            print(f"  no anchor set saved beside pi_pre in {path}: rolling one out at init "
+                  f"({cfg.retrain.anchor_envs} envs x {cfg.retrain.anchor_steps} steps)", flush=True)
+        else:
+            tree["anchor_set"] = anchors
+            print(f"  anchor set: {anchors.obs.shape[0]} pairs saved beside pi_pre", flush=True)
     what = "pi_pre" if cfg.phase == "recover" else "warm start"
     print(f"  {what} from {path} (normal-env eval return {meta.get('eval/return', float('nan')):.1f} "
           f"after {meta.get('env_steps', 0)} env steps)", flush=True)
@@ -263,6 +285,11 @@ def _main(argv=None) -> int:
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
         "sac": dataclasses.asdict(cfg.sac), "method": cfg.retrain.method, **sero_meta})
+    if cfg.phase == "train" and cfg.retrain.method != "sero":
+        one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(rs.sac))
+        n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
+        print(f"  anchor set of pi_pre: {n} state-action pairs with returns in "
+              f"{run_dir / 'pretrained' / checkpoint.ANCHORS}", flush=True)
     steady = chunk_times[1:] or chunk_times
     summary = {
         "stopped_by_time_limit": stopped_early, "chunks_completed": len(chunk_times),

@@ -290,7 +290,7 @@ _FULL = {
 # A demonstration that ends in minutes on a laptop CPU: few envs, tiny networks.
 _DEMO = dict(num_envs=16, total_env_steps=16_000, batch_size=256, grad_updates_per_iteration=2,
              buffer_size=20_000, min_replay_size=1024, num_evals=4, num_eval_envs=4,
-             episode_length=200)
+             episode_length=200, retrain=RetrainConfig(anchor_envs=8, anchor_steps=64))
 # Retraining: SeRO's budget is 1M env steps; MJX affords more. The demo on a CPU keeps the
 # pretrained networks and few envs.
 _RECOVER_FULL = dict(total_env_steps=10_000_000)

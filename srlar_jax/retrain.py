@@ -8,8 +8,10 @@
   reward, SAC updates with the KL term of Eq. 3 (set in its config), and the encoder and
   discriminator take one step on Eq. 1.
 
-`make_retrainer(config, train_env, sac)` returns the pure functions; the method switch of
-`RetrainConfig` decides which parts run, on one code path.
+`make_retrainer(config, train_env, sac, anchor_set)` returns the pure functions; the method
+switch of `RetrainConfig` decides which parts run, on one code path. The anchor set is the one
+saved beside pi_pre by its training phase (`make_anchor_collector`, `checkpoint.save_anchor_set`)
+or, when none was saved, collected the same way when retraining starts.
 """
 
 from __future__ import annotations
@@ -51,35 +53,15 @@ class Retrainer(NamedTuple):
     discriminator: networks.Discriminator
 
 
-def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC) -> Retrainer:
+def make_anchor_collector(config: Config, train_env: envs.RecoveryEnv, sac: SAC
+                          ) -> Callable[[SACState, jax.Array], AnchorSet]:
+    """`collect(sac_state, key)`: pi_pre (stochastic, as it acted in training) in the normal
+    env, retrain.anchor_envs x retrain.anchor_steps pairs with their returns-to-go
+    (bootstrapped with pi_pre's target critic at the rollout's end)."""
     r = config.retrain
-    gamma = config.sac.discount
-    encoder = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
-    discriminator = networks.Discriminator(tuple(r.discriminator_hidden))
-    contrastive_loss = abstraction.make_contrastive_loss(encoder, discriminator, r.lambda1,
-                                                         r.lambda2, r.distance)
-    opt = optax.adam(r.encoder_learning_rate)
-    K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
+    label_returns = make_return_labeller(config, sac)
 
-    def normalize(sac_state, obs):
-        return sac.normalize(sac_state.normalizer, obs)
-
-    def bootstrap_value(sac_state, next_obs):
-        """V(s') ~ min_i Q_target_i(s', tanh(mean pi(s'))): the value a chunk's return is
-        bootstrapped with."""
-        o = normalize(sac_state, next_obs)
-        mean, _ = sac.actor.apply(sac_state.policy_params, o)
-        return jnp.min(sac.critic.apply(sac_state.target_q_params, o, jnp.tanh(mean)), axis=-1)
-
-    def label_returns(sac_state, trs: Transition) -> Transition:
-        """Fills `return_to_go` of a time-major (T, n_envs) chunk."""
-        v = bootstrap_value(sac_state, trs.next_obs)
-        z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)
-        return trs.replace(return_to_go=z)
-
-    def collect_anchor_set(sac_state, key) -> AnchorSet:
-        """pi_pre (stochastic, as it acted in training) in the normal env: anchor_envs x
-        anchor_steps pairs with their returns-to-go."""
+    def collect(sac_state, key) -> AnchorSet:
         k_reset, k_roll = jax.random.split(key)
         start = jax.vmap(train_env.reset)(jax.random.split(k_reset, r.anchor_envs))
 
@@ -92,9 +74,45 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC) -> Ret
         trs = replay.flatten_time(label_returns(sac_state, trs))
         return AnchorSet(trs.obs, trs.action, trs.return_to_go)
 
+    return collect
+
+
+def make_return_labeller(config: Config, sac: SAC) -> Callable[[SACState, Transition], Transition]:
+    """`label(sac_state, trs)` fills `return_to_go` of a time-major (T, n_envs) chunk: Z^pi by
+    a reverse scan, cut at terminations, bootstrapped at truncations and the chunk's end with
+    V(s') ~ min_i Q_target_i(s', tanh(mean pi(s')))."""
+    gamma = config.sac.discount
+
+    def label(sac_state, trs: Transition) -> Transition:
+        o = sac.normalize(sac_state.normalizer, trs.next_obs)
+        mean, _ = sac.actor.apply(sac_state.policy_params, o)
+        v = jnp.min(sac.critic.apply(sac_state.target_q_params, o, jnp.tanh(mean)), axis=-1)
+        z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)
+        return trs.replace(return_to_go=z)
+
+    return label
+
+
+def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
+                   anchor_set: AnchorSet | None = None) -> Retrainer:
+    """`anchor_set`: the one saved beside pi_pre; None collects one in `init`."""
+    r = config.retrain
+    encoder = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
+    discriminator = networks.Discriminator(tuple(r.discriminator_hidden))
+    contrastive_loss = abstraction.make_contrastive_loss(encoder, discriminator, r.lambda1,
+                                                         r.lambda2, r.distance)
+    opt = optax.adam(r.encoder_learning_rate)
+    K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
+
+    def normalize(sac_state, obs):
+        return sac.normalize(sac_state.normalizer, obs)
+
+    label_returns = make_return_labeller(config, sac)
+    collect_anchor_set = make_anchor_collector(config, train_env, sac)
+
     def init(sac_state: SACState, key) -> RetrainState:
         k_anchor, k_enc, k_disc = jax.random.split(key, 3)
-        anchors = collect_anchor_set(sac_state, k_anchor)
+        anchors = anchor_set if anchor_set is not None else collect_anchor_set(sac_state, k_anchor)
         obs, act = anchors.obs[:1], anchors.action[:1]
         params = {"encoder": encoder.init(k_enc, obs, act),
                   "discriminator": discriminator.init(k_disc, jnp.zeros((1, r.embed_dim)),

@@ -85,7 +85,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     states start fresh and the buffer is prefilled with random actions as in a new run.
     Method "sero" retrains as SeRO does: only the policy (and its normaliser) is loaded, unless
     `retrain.sero.load_critic`, and `initial_networks["sero_variance_max"]` (the training
-    phase's m_j) is required."""
+    phase's m_j) is required. `initial_networks["anchor_set"]` (optional, a
+    `retrain.AnchorSet` saved beside pi_pre) replaces the anchor rollout at init."""
     env = envs.make(config.env, config.phase, config.episode_length)
     obs_size = env.observation_size
     recover = config.phase == "recover"
@@ -96,6 +97,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     use_sero = r.method == "sero"
     initial_networks = dict(initial_networks or {}) or None
     variance_max = initial_networks.pop("sero_variance_max", None) if initial_networks else None
+    anchor_set = initial_networks.pop("anchor_set", None) if initial_networks else None
     if recover and use_sero:
         if variance_max is None:
             raise ValueError("method 'sero' retrains a dropout actor trained with "
@@ -111,7 +113,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         consolidation_coef=r.sero.consol_coef if recover and use_sero else 0.0))
     sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
     retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
-                                        sac) if recover else None)
+                                        sac, anchor_set) if recover else None)
     label_returns = recover and config.retrain.uses_aux_reward
     buffer = ReplayBuffer(config.buffer_size)
     n_envs = config.num_envs

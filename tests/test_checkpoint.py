@@ -25,6 +25,19 @@ def test_round_trip_and_shape_mismatch(tmp_path):
         checkpoint.restore_pytree(tmp_path / "missing", state)
 
 
+def test_anchor_set_round_trip_and_misfit(tmp_path):
+    from srlar_jax.retrain import AnchorSet
+
+    k = jax.random.split(jax.random.PRNGKey(0), 3)
+    a = AnchorSet(jax.random.normal(k[0], (10, 5)), jax.random.normal(k[1], (10, 2)),
+                  jax.random.normal(k[2], (10,)))
+    assert checkpoint.load_anchor_set(tmp_path, 5, 2) is None  # none saved: collect instead
+    checkpoint.save_anchor_set(tmp_path, a)
+    jax.tree.map(np.testing.assert_array_equal, checkpoint.load_anchor_set(tmp_path, 5, 2), a)
+    with pytest.raises(checkpoint.CheckpointError, match=r"obs: checkpoint has shape \(10, 5\)"):
+        checkpoint.load_anchor_set(tmp_path, 6, 2)
+
+
 def test_write_json_is_whole_or_absent(tmp_path):
     checkpoint.write_json(tmp_path / "a.json", {"x": 1})
     loop = {}

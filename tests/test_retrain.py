@@ -94,3 +94,20 @@ def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
             config_lib.RetrainConfig(), **{field: value}))
+
+
+def test_a_saved_anchor_set_replaces_the_rollout():
+    from srlar_jax import retrain
+
+    cfg = _tiny("srlar")
+    env = envs.make(cfg.env, "train", cfg.episode_length)
+    from srlar_jax.sac import make_sac
+    sac = make_sac(env.observation_size, env.action_size, cfg.sac)
+    state = sac.init(jax.random.PRNGKey(0))
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    saved = retrain.AnchorSet(jax.random.normal(k[0], (7, env.observation_size)),
+                              jax.random.normal(k[1], (7, env.action_size)),
+                              jax.random.normal(k[2], (7,)))
+    rstate = retrain.make_retrainer(cfg, env, sac, saved).init(state, jax.random.PRNGKey(2))
+    jax.tree.map(np.testing.assert_array_equal, rstate.anchor_set, saved)
+    assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from srlar_jax import config as config_lib, train
+from srlar_jax import checkpoint, config as config_lib, train
 from srlar_jax.sac import SACConfig
 
 TINY = config_lib.Config(
@@ -137,6 +137,9 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps_per_seed"] >= 400
     assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
+    # The training phase leaves pi_pre's anchor set beside it (8 envs x 64 steps in the demo).
+    assert "anchor set of pi_pre: 512 state-action pairs" in r.stdout
+    assert checkpoint.saved_shapes(run / "pretrained" / "anchors")["obs"][0] == 512
     assert not list(run.rglob("*.tmp"))
 
 
@@ -146,6 +149,7 @@ def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
              "--episode-length", "30", "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "phase recover / method srlar" in r.stdout and "pi_pre from" in r.stdout
+    assert "anchor set: 16384 pairs saved beside pi_pre" in r.stdout
     assert "returned" in r.stdout and "ratio" in r.stdout
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     for k in ("eval/return", "eval/returned_fraction", "eval/steps_to_return",

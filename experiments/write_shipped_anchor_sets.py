@@ -1,0 +1,40 @@
+"""Writes the anchor set beside each shipped pretrained policy (srlar_jax/assets/pretrained/<env>/
+anchors): pi_pre rolled out in the normal env with the full preset's retrain.anchor_envs x
+retrain.anchor_steps, returns bootstrapped with its own target critic. New training-phase runs
+write theirs themselves; this is for the policies shipped before they did.
+
+    python experiments/write_shipped_anchor_sets.py [--envs ant hopper ...] [--overwrite]
+"""
+
+import argparse
+import shutil
+
+import jax
+
+from srlar_jax import checkpoint, cli, config as config_lib, envs
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", default=list(envs.TASKS))
+    p.add_argument("--overwrite", action="store_true")
+    a = p.parse_args()
+    for name in a.envs:
+        cfg = config_lib.preset(name, "full", phase="recover")
+        env = envs.make(name, "train", cfg.episode_length)
+        path = checkpoint.shipped_dir(name)
+        target = path / checkpoint.ANCHORS
+        if target.exists():
+            if not a.overwrite:
+                print(f"{name}: {target} exists; --overwrite replaces it")
+                continue
+            shutil.rmtree(target)
+        nets, _ = checkpoint.load_pretrained(name, env.observation_size, env.action_size, cfg.sac)
+        n = cli.write_anchor_set(path, cfg, nets, jax.random.PRNGKey(0))
+        rtg = checkpoint.load_anchor_set(path, env.observation_size, env.action_size).return_to_go
+        print(f"{name}: {n} pairs, return-to-go in [{float(rtg.min()):.1f}, {float(rtg.max()):.1f}]"
+              f", mean {float(rtg.mean()):.1f}; wrote {target}")
+
+
+if __name__ == "__main__":
+    main()
