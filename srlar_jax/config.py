@@ -76,8 +76,9 @@ class RetrainConfig:
     """States whose KL to pi_pre enters the actor loss. The paper does not say. Default: the
     in-distribution states of the batch only, where pi_pre is the policy to keep. Out of
     distribution pi_pre extrapolates: the shipped Ant's, flipped, has saturated pre-tanh means
-    and log-stds near -19, and holding pi there kept its entropy at about -137 (target -8),
-    so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
+    (|mean| ~10 against ~1.2 in the normal env) and log-stds ~-6 against -2
+    (experiments/probe_pi_pre_ood.py); holding pi there kept its entropy at about -137 (target
+    -8), so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
     experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max]."""
@@ -197,13 +198,26 @@ def _require(ok: bool, field: str, message: str):
 def _require_ints(obj, names, prefix=""):
     for name in names:
         v = getattr(obj, name)
-        _require(isinstance(v, int) and v >= 1, prefix + name, f"must be an integer >= 1, got {v!r}")
+        _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, prefix + name,
+                 f"must be an integer >= 1, got {v!r}")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _require_in(obj, name, lo, hi, prefix="", lo_open=True, hi_open=False):
+    v = getattr(obj, name)
+    ok = _is_number(v) and math.isfinite(v) and (lo < v if lo_open else lo <= v) and (
+        v < hi if hi_open else v <= hi)
+    _require(ok, prefix + name, f"must be a number in {'(' if lo_open else '['}{lo}, {hi}"
+             f"{')' if hi_open else ']'}, got {v!r}")
 
 
 def _require_finite(obj, names, prefix="", allow_zero=False):
     for name in names:
         v = getattr(obj, name)
-        ok = (v >= 0 if allow_zero else v > 0) and math.isfinite(v)
+        ok = _is_number(v) and math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
         _require(ok, prefix + name, f"must be finite and {'>=' if allow_zero else '>'} 0, got {v}")
 
 
@@ -221,7 +235,10 @@ def validate(c: Config) -> None:
     _require_ints(c, ("num_envs", "num_seeds", "total_env_steps", "episode_length",
                       "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",
                       "num_evals", "num_eval_envs"))
-    _require(c.min_replay_size >= 0, "min_replay_size", f"must be >= 0, got {c.min_replay_size}")
+    _require(isinstance(c.min_replay_size, int) and not isinstance(c.min_replay_size, bool)
+             and c.min_replay_size >= 0, "min_replay_size",
+             f"must be an integer >= 0, got {c.min_replay_size!r}")
+    _require(isinstance(c.seed, int), "seed", f"must be an integer, got {c.seed!r}")
     _require(c.batch_size <= c.buffer_size, "batch_size",
              f"must be <= buffer_size ({c.buffer_size}), got {c.batch_size}")
     _require(c.steps_per_iteration <= c.buffer_size, "buffer_size",
@@ -234,9 +251,12 @@ def validate(c: Config) -> None:
              f"must be a multiple of the {n_dev} local devices, got {c.num_envs}")
     s = c.sac
     _require_finite(s, ("learning_rate", "alpha_learning_rate", "init_alpha"), "sac.")
-    _require(0.0 < s.discount <= 1.0, "sac.discount", f"must be in (0, 1], got {s.discount}")
-    _require(0.0 < s.tau <= 1.0, "sac.tau", f"must be in (0, 1], got {s.tau}")
-    _require(s.reward_scaling > 0, "sac.reward_scaling", f"must be > 0, got {s.reward_scaling}")
+    _require_in(s, "discount", 0.0, 1.0, "sac.")
+    _require_in(s, "tau", 0.0, 1.0, "sac.")
+    _require_finite(s, ("reward_scaling",), "sac.")
+    for k in ("target_entropy_scale", "log_std_min", "log_std_max", "kl_log_std_floor"):
+        v = getattr(s, k)
+        _require(_is_number(v) and math.isfinite(v), f"sac.{k}", f"must be a finite number, got {v!r}")
     _require(s.log_std_min < s.log_std_max, "sac.log_std_min",
              f"must be < log_std_max ({s.log_std_max}), got {s.log_std_min}")
     _require_widths(s, ("policy_hidden", "critic_hidden"), "sac.")
@@ -246,15 +266,16 @@ def validate(c: Config) -> None:
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
     _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"),
                   "retrain.")
-    _require(1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
+    _require(isinstance(r.num_positive_bins, int) and not isinstance(r.num_positive_bins, bool)
+             and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
     _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
     _require_widths(r, ("encoder_hidden", "discriminator_hidden"), "retrain.")
     _require_finite(r.sero, ("aux_coef", "consol_coef"), "retrain.sero.", allow_zero=True)
-    _require(0.0 < r.sero.dropout < 1.0, "retrain.sero.dropout",
-             f"must be in (0, 1), got {r.sero.dropout}")
-    _require(isinstance(r.sero.num_passes, int) and r.sero.num_passes >= 2,
+    _require_in(r.sero, "dropout", 0.0, 1.0, "retrain.sero.", hi_open=True)
+    _require(isinstance(r.sero.num_passes, int) and not isinstance(r.sero.num_passes, bool)
+             and r.sero.num_passes >= 2,
              "retrain.sero.num_passes", f"must be an integer >= 2, got {r.sero.num_passes!r}")
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
