@@ -2,6 +2,8 @@
 # Retrain one task from its shipped pi_pre with several methods, one after another on one GPU
 # (never side by side: time-slicing one card distorts every run's throughput), on the same
 # seeds. Each run's directory (checkpoints left out) is packed into $OUT/<env>-<method>.tar.gz.
+# The whole run state is checkpointed only at the end or when the time limit stops a run
+# (--checkpoint-every 1000): a full Ant state holds a ~1 GB replay buffer per seed.
 #
 #   experiments/retrain_methods.sh ENV TIME_LIMIT_S METHOD [METHOD ...] -- [extra CLI flags]
 #
@@ -16,7 +18,7 @@ mkdir -p runs "$out"
 for m in "${methods[@]}"; do
   dir=runs/$env-$m
   python -m srlar_jax.train --env "$env" --phase recover --size full --retrain.method "$m" \
-    --time-limit "$limit" --keep-checkpoints 1 --run-dir "$dir" --overwrite "$@" \
+    --time-limit "$limit" --keep-checkpoints 1 --checkpoint-every 1000 --run-dir "$dir" --overwrite "$@" \
     2>&1 | grep -v -E "UserWarning|warnings.warn|Failed to import" | tee "$dir.log" || true
   cp "$dir.log" "$dir/" 2>/dev/null || true
   tar -czf "$out/$env-$m.tar.gz" --exclude=checkpoints -C runs "$env-$m"

@@ -38,11 +38,22 @@ def write_json(path, obj) -> None:
         raise
 
 
+# orbax cannot store an array with no elements (MJX keeps some, e.g. `act` of a model without
+# activation states): such a leaf is stored as this one-element stand-in and restored as zeros
+# of the target's shape.
+_EMPTY_STAND_IN = (1,)
+
+
+def _is_empty(x) -> bool:
+    return int(np.prod(np.shape(x))) == 0
+
+
 def save_pytree(path, tree: Any) -> None:
     path = pathlib.Path(path).absolute()
     if path.exists():
         raise CheckpointError(f"checkpoint {path} already exists; refusing to overwrite it")
-    tree = jax.device_get(tree)
+    tree = jax.tree.map(lambda x: np.zeros(_EMPTY_STAND_IN, np.asarray(x).dtype)
+                        if _is_empty(x) else x, jax.device_get(tree))
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(path, tree)
         ckptr.wait_until_finished()
@@ -89,8 +100,8 @@ def restore_pytree(path, target: Any) -> Any:
         raise CheckpointError(f"no checkpoint at {path}")
     with ocp.StandardCheckpointer() as ckptr:
         saved = _saved_shapes(ckptr, path)
-        wanted = {_path_str(kp): tuple(np.shape(x)) for kp, x in
-                  jax.tree_util.tree_flatten_with_path(target)[0]}
+        wanted = {_path_str(kp): _EMPTY_STAND_IN if _is_empty(x) else tuple(np.shape(x))
+                  for kp, x in jax.tree_util.tree_flatten_with_path(target)[0]}
         problems = []
         for k in sorted(set(saved) | set(wanted)):
             if k not in saved:
@@ -102,12 +113,15 @@ def restore_pytree(path, target: Any) -> Any:
         if problems:
             shown = "; ".join(problems[:6]) + (f"; and {len(problems) - 6} more" if len(problems) > 6 else "")
             raise CheckpointError(f"checkpoint {path} does not fit the config: {shown}")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
-                                if not isinstance(x, jax.ShapeDtypeStruct) else x, target)
+        dtype = lambda x: x.dtype if isinstance(x, jax.ShapeDtypeStruct) else np.asarray(x).dtype
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+            _EMPTY_STAND_IN if _is_empty(x) else np.shape(x), dtype(x)), target)
         try:
-            return ckptr.restore(path, abstract)
+            restored = ckptr.restore(path, abstract)
         except Exception as e:
             raise CheckpointError(f"cannot restore checkpoint {path}: {e}") from e
+        return jax.tree.map(lambda t, r: np.zeros(np.shape(t), dtype(t)) if _is_empty(t) else r,
+                            target, restored)
 
 
 PRETRAINED = pathlib.Path(__file__).parent / "assets" / "pretrained"

@@ -5,8 +5,10 @@
     python -m srlar_jax.train --env ant --help                   # every field, with the preset
 
 The run directory holds `config.json`, `metrics.csv` (a row per chunk and seed),
-`checkpoints/` (orbax, the last two chunks), `policy/` (the final SAC state of every seed) and
-`summary.json`. Each file is written whole or not at all.
+`checkpoints/` (orbax: the whole run state of the last chunks, buffer and env states included),
+`policy/` (the final SAC state of every seed) and `summary.json`. Each file is written whole or
+not at all. `--resume DIR` continues a run that was stopped or killed from its last checkpoint
+and ends as the unbroken run would (same parameters and metrics).
 """
 
 from __future__ import annotations
@@ -15,8 +17,10 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import json
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -48,10 +52,16 @@ class Args:
     states and the buffer start fresh."""
     keep_checkpoints: int = 2
     """Chunk checkpoints kept in run_dir/checkpoints."""
+    checkpoint_every: int = 1
+    """Checkpoint the whole run state (replay buffer included: ~1 GB per seed for a full Ant
+    run) every this many chunks, after the last one, and when the time limit stops the run."""
+    resume: Optional[str] = None
+    """Continue the run in this directory from its last checkpoint. The command's config must
+    equal the run's config.json (the differing fields are named otherwise)."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
-    completed, and summary.json says it was stopped."""
+    completed, summary.json says it was stopped, and `--resume` continues it."""
 
 
 class UsageError(ValueError):
@@ -83,6 +93,58 @@ def _fmt_steps(n: float) -> str:
 def _fmt_time(s: float) -> str:
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def committed_checkpoints(ckpt_dir: pathlib.Path) -> list[pathlib.Path]:
+    """The chunk checkpoints orbax finished writing, oldest first (an interrupted save leaves a
+    temporary directory under another name, never a chunk_NNNNN one)."""
+    if not ckpt_dir.is_dir():
+        return []
+    return sorted(p for p in ckpt_dir.iterdir()
+                  if p.is_dir() and re.fullmatch(r"chunk_\d{5}", p.name))
+
+
+def _config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """Dotted names of the fields where two asdict'ed configs differ (tuples == lists)."""
+    out = []
+    for k in sorted(set(saved) | set(current)):
+        a, b = saved.get(k), current.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_diff(a, b, f"{prefix}{k}.")
+        elif json.loads(json.dumps(a, default=str)) != json.loads(json.dumps(b, default=str)):
+            out.append(f"{prefix}{k} ({a!r} in the run, {b!r} now)")
+    return out
+
+
+def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
+    if not (run_dir / "config.json").exists():
+        raise UsageError(f"--resume {run_dir}: no run there (no config.json)")
+    summary = run_dir / "summary.json"
+    if summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit"):
+        raise UsageError(f"--resume {run_dir}: the run is complete (summary.json exists)")
+    saved = json.loads((run_dir / "config.json").read_text())["config"]
+    diff = _config_diff(saved, dataclasses.asdict(cfg))
+    if diff:
+        raise UsageError(f"--resume {run_dir}: the config differs from the run's: "
+                         + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
+
+
+def _keep_csv_rows(path: pathlib.Path, chunks: int) -> None:
+    """Drops metrics rows of chunks after the checkpoint a resumed run continues from."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    fields = list(rows[0]) if rows else []
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        if fields:
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(r for r in rows if int(r["chunk"]) <= chunks)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
@@ -177,6 +239,16 @@ def _main(argv=None) -> int:
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
 
     # Everything that can refuse the run does so before the run directory is touched.
+    if args.checkpoint_every < 1 or args.keep_checkpoints < 1:
+        raise UsageError("--checkpoint-every and --keep-checkpoints must be >= 1")
+    need = train_lib.memory_estimate(cfg)
+    limit, where = train_lib.device_memory_limit()
+    if limit is not None and need["total"] > limit:
+        gib = lambda b: f"{b / 2**30:.1f} GiB"
+        raise UsageError(
+            f"this run needs at least {gib(need['total'])} of device memory (replay buffer "
+            f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])}), more than "
+            f"the {gib(limit)} of {where}: lower --buffer-size, --num-envs or --num-seeds")
     if cfg.phase == "recover" and args.init_from is not None:
         raise UsageError("--init-from is for the training phase; the recovery phase loads "
                          "pi_pre from --retrain.pretrained")
@@ -184,14 +256,20 @@ def _main(argv=None) -> int:
     initial, pre_meta = (None, {}) if source is None else _load_initial_networks(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
-    _prepare_run_dir(run_dir, args.overwrite)
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
-    checkpoint.write_json(run_dir / "config.json", {
-        "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
-        "init_from": args.init_from, "git_revision": _git_revision(), "devices": [str(d) for d in devices],
-        "device_kind": devices[0].device_kind})
+    if args.resume is not None:
+        run_dir = pathlib.Path(args.resume)
+        if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
+            raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
+        _check_resume(run_dir, cfg)
+    else:
+        run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+        _prepare_run_dir(run_dir, args.overwrite)
+        checkpoint.write_json(run_dir / "config.json", {
+            "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
+            "init_from": args.init_from, "git_revision": _git_revision(),
+            "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
           + (f" / method {cfg.retrain.method}"
              if cfg.phase == "recover" or cfg.retrain.method == "sero" else "")
@@ -203,8 +281,18 @@ def _main(argv=None) -> int:
     trainer = train_lib.make_trainer(cfg, initial)
     init, chunk = train_lib.compiled_seed_functions(trainer)
     keys = train_lib.seed_keys(cfg)
+    ckpt_dir = run_dir / "checkpoints"
+    done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()
-    rs = jax.block_until_ready(init(keys))
+    if done:
+        # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
+        rs = checkpoint.restore_pytree(done[-1], jax.eval_shape(init, keys))
+        rs = jax.tree.map(jax.numpy.asarray, rs)
+        start_chunk = int(done[-1].name.split("_")[1])
+        print(f"  resuming from {done[-1]} (chunk {start_chunk} of {cfg.num_chunks})", flush=True)
+    else:
+        rs = jax.block_until_ready(init(keys))
+        start_chunk = 0
     t_init = time.time() - t0
     t1 = time.time()
     chunk = chunk.lower(rs).compile()
@@ -214,16 +302,26 @@ def _main(argv=None) -> int:
 
     csv_path = run_dir / "metrics.csv"
     writer = None
-    ckpt_dir = run_dir / "checkpoints"
+    if args.resume is not None:
+        _keep_csv_rows(csv_path, start_chunk)
     ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
     t_train = time.time()
     stopped_early = False
-    with open(csv_path, "w", newline="") as f:
-        for c in range(cfg.num_chunks):
-            if (args.time_limit is not None and c > 0
+    resumed_csv = args.resume is not None and csv_path.exists() and csv_path.stat().st_size > 0
+    def save_checkpoint(chunks_done: int):
+        path = ckpt_dir / f"chunk_{chunks_done:05d}"
+        if chunks_done > start_chunk and not path.exists():
+            checkpoint.save_pytree(path, rs)
+            for old in committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
+                shutil.rmtree(old, ignore_errors=True)
+
+    with open(csv_path, "a" if resumed_csv else "w", newline="") as f:
+        for c in range(start_chunk, cfg.num_chunks):
+            if (args.time_limit is not None and chunk_times
                     and time.time() - t0 + chunk_times[-1] > args.time_limit):
                 stopped_early = True
+                save_checkpoint(c)
                 print(f"  time limit of {args.time_limit:.0f}s reached after {c} of "
                       f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
                 break
@@ -244,22 +342,21 @@ def _main(argv=None) -> int:
                     for s in range(cfg.num_seeds)]
             if writer is None:
                 writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                writer.writeheader()
+                if not resumed_csv:
+                    writer.writeheader()
             writer.writerows(rows)
             f.flush()
             os.fsync(f.fileno())
             bad = [k.split("/", 1)[1] for k, v in m.items()
                    if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
             if bad:
-                good = sorted(ckpt_dir.glob("chunk_*"))
+                good = committed_checkpoints(ckpt_dir)
                 print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
                       f"{steps}); stopped. Last good checkpoint: "
                       f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
                 return 3
-            checkpoint.save_pytree(ckpt_dir / f"chunk_{c + 1:05d}", rs.sac)
-            old = sorted(ckpt_dir.glob("chunk_*"))[:-args.keep_checkpoints]
-            for p in old:
-                shutil.rmtree(p, ignore_errors=True)
+            if (c + 1) % args.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
+                save_checkpoint(c + 1)
             sps = cfg.env_steps_per_chunk * cfg.num_seeds / dt
             eta = np.mean(chunk_times[1:] or chunk_times) * (cfg.num_chunks - c - 1)
             ev = np.asarray(m["eval/return"])
@@ -275,6 +372,12 @@ def _main(argv=None) -> int:
                     line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
             print(line + f" | ETA {_fmt_time(eta)}", flush=True)
 
+    if not last:  # resumed after the last chunk's checkpoint: its metrics are in the CSV
+        rows = list(csv.DictReader(open(csv_path, newline="")))
+        last = {k: np.asarray([float(r[k]) for r in rows if int(r["chunk"]) == start_chunk])
+                for k in rows[-1] if "/" in k or k == "env_steps"}
+    for final in ("policy", "pretrained"):  # left half-written by a kill at the very end
+        shutil.rmtree(run_dir / final, ignore_errors=True)
     checkpoint.save_pytree(run_dir / "policy", rs.sac)
     best = int(np.argmax(last["eval/return"]))
     sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(rs.sero.variance_max[best])]}
@@ -290,9 +393,9 @@ def _main(argv=None) -> int:
         n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
         print(f"  anchor set of pi_pre: {n} state-action pairs with returns in "
               f"{run_dir / 'pretrained' / checkpoint.ANCHORS}", flush=True)
-    steady = chunk_times[1:] or chunk_times
+    steady = chunk_times[1:] or chunk_times or [float("nan")]
     summary = {
-        "stopped_by_time_limit": stopped_early, "chunks_completed": len(chunk_times),
+        "stopped_by_time_limit": stopped_early, "chunks_completed": start_chunk + len(chunk_times),
         "command": command, "size": size_note, "device_kind": devices[0].device_kind,
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),

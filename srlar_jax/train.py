@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State
 from flax import struct
 
@@ -316,6 +318,37 @@ def make_train(config: Config, initial_networks: dict | None = None
                             length=config.num_chunks)
 
     return train
+
+
+def memory_estimate(config: Config) -> dict[str, int]:
+    """Bytes the run's largest arrays take on the device, from shapes alone (nothing is
+    allocated): the replay buffers and the env states (running, restart and evaluation
+    batches), over all seeds. Networks, batches and XLA's scratch space come on top."""
+    env = envs.make(config.env, config.phase, config.episode_length)
+    obs, act = env.observation_size, env.action_size
+    row = 4 * (2 * obs + act + len(dataclasses.fields(Transition)) - 3)  # float32 fields
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    per_env = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+                  for x in jax.tree.leaves(state))
+    buffer = config.buffer_size * row * config.num_seeds
+    env_states = per_env * (2 * config.num_envs + config.num_eval_envs) * config.num_seeds
+    return {"replay_buffer": buffer, "env_states": env_states, "total": buffer + env_states}
+
+
+def device_memory_limit() -> tuple[int | None, str]:
+    """(bytes, where from) the first device offers: the allocator's limit on a GPU/TPU, the
+    machine's physical memory on a CPU; None when neither can be read."""
+    d = jax.devices()[0]
+    try:
+        stats = d.memory_stats() or {}
+    except Exception:
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]), f"{d.device_kind} memory"
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "physical memory"
+    except (ValueError, OSError, AttributeError):
+        return None, "unknown"
 
 
 def seed_keys(config: Config) -> jax.Array:

@@ -46,3 +46,28 @@ def test_write_json_is_whole_or_absent(tmp_path):
         checkpoint.write_json(tmp_path / "a.json", {"x": 2, "loop": loop})
     assert (tmp_path / "a.json").read_text().strip() == '{\n  "x": 1\n}'
     assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_arrays_without_elements_round_trip(tmp_path):
+    # MJX states hold some (e.g. `act` of a model without activations); orbax cannot store them.
+    tree = {"a": np.arange(3.0, dtype=np.float32), "empty": np.zeros((4, 0), np.float32)}
+    checkpoint.save_pytree(tmp_path / "ck", tree)
+    back = checkpoint.restore_pytree(tmp_path / "ck", tree)
+    assert back["empty"].shape == (4, 0)
+    np.testing.assert_array_equal(back["a"], tree["a"])
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garble", "drop_metadata"])
+def test_corrupt_checkpoint_is_refused_with_a_clear_error(tmp_path, damage):
+    tree = {"w": np.arange(1000.0, dtype=np.float32)}
+    checkpoint.save_pytree(tmp_path / "ck", tree)
+    files = [p for p in (tmp_path / "ck").rglob("*") if p.is_file()]
+    for p in files:
+        if damage == "truncate":
+            p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 3])
+        elif damage == "garble":
+            p.write_bytes(b"\x00garbage" * 7)
+        elif p.name.startswith("_") or "METADATA" in p.name or p.suffix == ".ocdbt":
+            p.unlink()
+    with pytest.raises(checkpoint.CheckpointError, match=r"cannot (read|restore) checkpoint|does not fit"):
+        checkpoint.restore_pytree(tmp_path / "ck", tree)

@@ -172,3 +172,101 @@ def test_cli_stops_on_non_finite_values_and_keeps_the_last_good_checkpoint(tmp_p
     assert not list((run / "checkpoints").iterdir())
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert float(rows[0]["nonfinite/networks"]) == 1.0
+
+
+RESUME_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+              "--total-env-steps", "1200", "--min-replay-size", "64", "--num-evals", "6",
+              "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32"]
+
+
+def _data_rows(path):
+    try:
+        return list(csv.DictReader(path.open()))
+    except (FileNotFoundError, KeyError):
+        return []
+
+
+def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
+    import random
+    import time
+
+    unbroken = tmp_path / "unbroken"
+    r = _cli(*RESUME_RUN, "--run-dir", str(unbroken))
+    assert r.returncode == 0, r.stdout + r.stderr
+
+    # The same run, killed with SIGKILL at random moments after its first rows appear (in a
+    # chunk, in a checkpoint write, ...) and resumed each time until it completes.
+    run, rng = tmp_path / "killed", random.Random(0)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    args = [*RESUME_RUN, "--run-dir", str(run)]
+    kills, log = 0, tmp_path / "launches.log"
+    while True:
+        with open(log, "a") as out:
+            proc = subprocess.Popen([sys.executable, "-m", "srlar_jax.train", *args], env=env,
+                                    stdout=out, stderr=subprocess.STDOUT)
+        if kills < 3:
+            deadline = time.time() + 600
+            while len(_data_rows(run / "metrics.csv")) <= kills and proc.poll() is None:
+                assert time.time() < deadline
+                time.sleep(0.05)
+            time.sleep(rng.uniform(0.0, 0.5))
+        if proc.poll() is None and kills < 3:
+            proc.kill()
+            proc.wait()
+            kills += 1
+            args = [*RESUME_RUN, "--resume", str(run)]
+            continue
+        assert proc.wait() == 0, log.read_text()[-3000:]
+        break
+    assert kills == 3
+    # Resumes continued from checkpoints (a restart from scratch would also match the unbroken
+    # run, and prove nothing).
+    assert "resuming from" in log.read_text()
+
+    a, b = _data_rows(unbroken / "metrics.csv"), _data_rows(run / "metrics.csv")
+    assert [r["chunk"] for r in b] == [str(c) for c in range(1, 7)]  # none lost or repeated
+    for ra, rb in zip(a, b):
+        for k in ra:
+            if k not in ("wall_time", "chunk_seconds"):
+                assert ra[k] == rb[k], (k, ra[k], rb[k])
+    pa, pb = (checkpoint.saved_shapes(d / "policy") for d in (unbroken, run))
+    assert pa == pb
+    from srlar_jax import cli
+    cfg = config_lib.preset("hopper", "demo", num_envs=4, total_env_steps=1200, min_replay_size=64,
+                            num_evals=6, episode_length=30, num_eval_envs=2, batch_size=32)
+    target = jax.eval_shape(train.make_trainer(cfg).init, jax.random.PRNGKey(0)).sac
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1,) + x.shape, x.dtype), target)
+    sa, sb = (checkpoint.restore_pytree(d / "policy", target) for d in (unbroken, run))
+    jax.tree.map(np.testing.assert_array_equal, sa, sb)
+    assert cli.committed_checkpoints(run / "checkpoints")
+
+
+def test_cli_resume_refuses_a_changed_config(tmp_path):
+    run = tmp_path / "run"
+    (run).mkdir()
+    r = _cli(*RESUME_RUN, "--resume", str(run))
+    assert r.returncode == 2 and "no run there" in r.stderr
+    r = _cli(*RESUME_RUN, "--total-env-steps", "400", "--num-evals", "2", "--run-dir", str(run))
+    assert r.returncode == 0, r.stderr
+    r = _cli(*RESUME_RUN, "--resume", str(run))
+    assert r.returncode == 2 and "the run is complete" in r.stderr
+    (run / "summary.json").unlink()
+    r = _cli(*RESUME_RUN, "--batch-size", "16", "--resume", str(run))
+    assert r.returncode == 2, r.stderr
+    assert "batch_size (32 in the run, 16 now)" in r.stderr and "total_env_steps" in r.stderr
+
+
+def test_memory_estimate_and_refusal_before_allocation(tmp_path):
+    cfg = config_lib.preset("hopper", "demo")
+    est = train.memory_estimate(cfg)
+    env = train.envs.make("hopper", "train")
+    row = 4 * (2 * env.observation_size + env.action_size + 6)
+    assert est["replay_buffer"] == cfg.buffer_size * row
+    assert est["total"] == est["replay_buffer"] + est["env_states"] > 0
+    # 10^11 transitions cannot fit this machine: refused at once, nothing written.
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--buffer-size",
+             "100000000000", "--run-dir", str(run))
+    assert r.returncode == 2, r.stderr
+    assert "needs at least" in r.stderr and "replay buffer" in r.stderr and "--buffer-size" in r.stderr
+    assert not run.exists()
