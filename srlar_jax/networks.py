@@ -86,7 +86,7 @@ def tanh_log_det_jacobian(u):
 def sample_tanh_gaussian(key, mean, log_std):
     """(action, log_prob) of a = tanh(u), u ~ N(mean, std^2), by the change of variables."""
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
-    return jnp.tanh(u), gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+    return jnp.tanh(u), tanh_gaussian_log_prob(u, mean, log_std)
 
 
 def tanh_gaussian_log_prob(u, mean, log_std):

@@ -13,6 +13,7 @@ and is usable from any JAX code: build it with `make_sac(obs_size, action_size, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, Literal, NamedTuple
 
 import jax
@@ -109,22 +110,23 @@ class Losses(NamedTuple):
     dist: Callable  # (policy_params, obs, dropout_key=None) -> (mean, log_std)
 
 
+def _dropout_split(config: SACConfig, key):
+    """(sampling key, dropout key): the second is None without actor dropout, so plain SAC's
+    random streams do not depend on the dropout option."""
+    return tuple(jax.random.split(key)) if config.actor_dropout > 0 else (key, None)
+
+
 def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACConfig,
                 target_entropy: float) -> Losses:
     """The three SAC losses as pure functions of (params, ..., batch, key)."""
 
-    dropout = config.actor_dropout > 0
-
     def dist(policy_params, obs, key=None):
         """(mean, log_std) of pi(.|obs); a dropout actor draws its masks from `key`."""
-        if dropout and key is not None:
+        if config.actor_dropout > 0 and key is not None:
             return actor.apply(policy_params, obs, deterministic=False, rngs={"dropout": key})
         return actor.apply(policy_params, obs)
 
-    def split(key):
-        """(sampling key, dropout key): the second is None without dropout, so plain SAC's
-        random streams do not depend on the dropout option."""
-        return tuple(jax.random.split(key)) if dropout else (key, None)
+    split = functools.partial(_dropout_split, config)
 
     def critic_loss(q_params, target_q_params, policy_params, alpha, batch: Transition,
                     obs, next_obs, key):
@@ -183,9 +185,6 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
     critic = networks.TwinCritic(tuple(config.critic_hidden))
     target_entropy = -config.target_entropy_scale * action_size
     losses = make_losses(actor, critic, config, target_entropy)
-
-    def split_key(key):
-        return tuple(jax.random.split(key)) if config.actor_dropout > 0 else (key, None)
     policy_opt = optax.adam(config.learning_rate)
     q_opt = optax.adam(config.learning_rate)
     alpha_opt = optax.adam(config.alpha_learning_rate)
@@ -219,9 +218,11 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         q_updates, q_opt_state = q_opt.update(q_grads, state.q_opt_state)
         q_params = optax.apply_updates(state.q_params, q_updates)
 
+        # What the frozen reference policy (pi_pre, SeRO's pi_orig) sees, if a term needs it.
+        if config.kl_beta > 0 or config.consolidation_coef > 0:
+            ref_obs = normalize(state.reference_normalizer, batch.obs)
         reference = None
         if config.kl_beta > 0:
-            ref_obs = normalize(state.reference_normalizer, batch.obs)
             weight = (1.0 - batch.ood if config.kl_where == "in_distribution"
                       else jnp.ones_like(batch.ood))
             reference = jax.lax.stop_gradient(
@@ -230,7 +231,6 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         if config.consolidation_coef > 0:
             # a_orig ~ the frozen original policy at s, its dropout active (as SeRO acts).
             k_pi, k_orig, k_orig_drop = jax.random.split(k_pi, 3)
-            ref_obs = normalize(state.reference_normalizer, batch.obs)
             o_mean, o_log_std = losses.dist(state.reference_policy_params, ref_obs, k_orig_drop)
             u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
             consolidation = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
@@ -262,7 +262,7 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         evaluates with dropout on)."""
         k_drop = None
         if key is not None:
-            key, k_drop = split_key(key)
+            key, k_drop = _dropout_split(config, key)
         mean, log_std = losses.dist(policy_params, normalize(normalizer, obs), k_drop)
         if deterministic:
             return jnp.tanh(mean)
