@@ -24,18 +24,24 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, unreadable or does not fit the config."""
 
 
-def write_json(path, obj) -> None:
+def write_text(path, text: str) -> None:
+    """Writes `text` to `path` whole or not at all (a temporary file, synced, then renamed)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, default=str)
-            f.write("\n")
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json(path, obj) -> None:
+    write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
 # orbax cannot store an array with no elements (MJX keeps some, e.g. `act` of a model without

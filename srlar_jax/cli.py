@@ -17,6 +17,7 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import io
 import json
 import os
 import pathlib
@@ -135,16 +136,12 @@ def _keep_csv_rows(path: pathlib.Path, chunks: int) -> None:
         return
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    fields = list(rows[0]) if rows else []
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        if fields:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(r for r in rows if int(r["chunk"]) <= chunks)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    out = io.StringIO()
+    if rows:
+        w = csv.DictWriter(out, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(r for r in rows if int(r["chunk"]) <= chunks)
+    checkpoint.write_text(path, out.getvalue())
 
 
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:

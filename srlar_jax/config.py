@@ -195,11 +195,15 @@ def _require(ok: bool, field: str, message: str):
         raise ConfigError(field, message)
 
 
-def _require_ints(obj, names, prefix=""):
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _require_ints(obj, names, prefix="", minimum=1):
     for name in names:
         v = getattr(obj, name)
-        _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, prefix + name,
-                 f"must be an integer >= 1, got {v!r}")
+        _require(_is_int(v) and v >= minimum, prefix + name,
+                 f"must be an integer >= {minimum}, got {v!r}")
 
 
 def _is_number(v) -> bool:
@@ -235,9 +239,7 @@ def validate(c: Config) -> None:
     _require_ints(c, ("num_envs", "num_seeds", "total_env_steps", "episode_length",
                       "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",
                       "num_evals", "num_eval_envs"))
-    _require(isinstance(c.min_replay_size, int) and not isinstance(c.min_replay_size, bool)
-             and c.min_replay_size >= 0, "min_replay_size",
-             f"must be an integer >= 0, got {c.min_replay_size!r}")
+    _require_ints(c, ("min_replay_size",), minimum=0)
     _require(isinstance(c.seed, int), "seed", f"must be an integer, got {c.seed!r}")
     _require(c.batch_size <= c.buffer_size, "batch_size",
              f"must be <= buffer_size ({c.buffer_size}), got {c.batch_size}")
@@ -266,17 +268,14 @@ def validate(c: Config) -> None:
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
     _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"),
                   "retrain.")
-    _require(isinstance(r.num_positive_bins, int) and not isinstance(r.num_positive_bins, bool)
-             and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
+    _require(_is_int(r.num_positive_bins) and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
     _require_finite(r, ("max_aux_reward", "encoder_learning_rate"), "retrain.")
     _require_widths(r, ("encoder_hidden", "discriminator_hidden"), "retrain.")
     _require_finite(r.sero, ("aux_coef", "consol_coef"), "retrain.sero.", allow_zero=True)
     _require_in(r.sero, "dropout", 0.0, 1.0, "retrain.sero.", hi_open=True)
-    _require(isinstance(r.sero.num_passes, int) and not isinstance(r.sero.num_passes, bool)
-             and r.sero.num_passes >= 2,
-             "retrain.sero.num_passes", f"must be an integer >= 2, got {r.sero.num_passes!r}")
+    _require_ints(r.sero, ("num_passes",), "retrain.sero.", minimum=2)
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")

@@ -325,11 +325,13 @@ def memory_estimate(config: Config) -> dict[str, int]:
     allocated): the replay buffers and the env states (running, restart and evaluation
     batches), over all seeds. Networks, batches and XLA's scratch space come on top."""
     env = envs.make(config.env, config.phase, config.episode_length)
-    obs, act = env.observation_size, env.action_size
-    row = 4 * (2 * obs + act + len(dataclasses.fields(Transition)) - 3)  # float32 fields
+    nbytes = lambda tree: sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+                              for x in jax.tree.leaves(tree))
     state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    per_env = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
-                  for x in jax.tree.leaves(state))
+    # One buffer row is what the trainer stores: envs.transition of a step.
+    row = nbytes(jax.eval_shape(lambda s: envs.transition(s, jnp.zeros(env.action_size), s),
+                                state))
+    per_env = nbytes(state)
     buffer = config.buffer_size * row * config.num_seeds
     env_states = per_env * (2 * config.num_envs + config.num_eval_envs) * config.num_seeds
     return {"replay_buffer": buffer, "env_states": env_states, "total": buffer + env_states}
