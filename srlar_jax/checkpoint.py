@@ -25,7 +25,10 @@ class CheckpointError(ValueError):
 
 
 def write_text(path, text: str) -> None:
-    """Writes `text` to `path` whole or not at all (a temporary file, synced, then renamed)."""
+    """Writes `text` to `path` whole or not at all (a temporary file, synced, then renamed).
+    In a multi-host job only process 0 writes."""
+    if jax.process_index() != 0:
+        return
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -58,9 +61,17 @@ def save_pytree(path, tree: Any) -> None:
     path = pathlib.Path(path).absolute()
     if path.exists():
         raise CheckpointError(f"checkpoint {path} already exists; refusing to overwrite it")
+    from srlar_jax import parallel  # noqa: PLC0415 (parallel imports config, config envs)
+
+    # Gathered to the host on every process (a multi-host array included); process 0 writes.
+    host = parallel.to_host(tree)
+    if jax.process_index() != 0:
+        return
     tree = jax.tree.map(lambda x: np.zeros(_EMPTY_STAND_IN, np.asarray(x).dtype)
-                        if _is_empty(x) else x, jax.device_get(tree))
-    with ocp.StandardCheckpointer() as ckptr:
+                        if _is_empty(x) else x, host)
+    only_here = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+    with ocp.StandardCheckpointer(**({"multiprocessing_options": only_here}
+                                     if jax.process_count() > 1 else {})) as ckptr:
         ckptr.save(path, tree)
         ckptr.wait_until_finished()
 

@@ -32,7 +32,7 @@ import jax
 import numpy as np
 import tyro
 
-from srlar_jax import checkpoint, config as config_lib, envs
+from srlar_jax import checkpoint, config as config_lib, envs, parallel
 from srlar_jax.config import Config, ConfigError
 
 
@@ -59,6 +59,13 @@ class Args:
     resume: Optional[str] = None
     """Continue the run in this directory from its last checkpoint. The command's config must
     equal the run's config.json (the differing fields are named otherwise)."""
+    coordinator: Optional[str] = None
+    """Multi-host: the coordinator's host:port for `jax.distributed.initialize` (with
+    --num-processes and --process-id); left out, a SLURM job of several tasks is detected."""
+    num_processes: Optional[int] = None
+    """Multi-host: the number of processes (hosts) of the job."""
+    process_id: Optional[int] = None
+    """Multi-host: this process's index; process 0 writes the run directory."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
@@ -74,6 +81,9 @@ def _pre_parse(argv):
     p.add_argument("--env", default="ant")
     p.add_argument("--phase", default="recover")
     p.add_argument("--size", default="auto")
+    p.add_argument("--coordinator", default=None)
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
     known, _ = p.parse_known_args(argv)
     return known
 
@@ -117,6 +127,24 @@ def _config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
     return out
 
 
+_LAYOUT_FIELDS = ("devices", "seed_devices")
+
+
+def _saved_data_shards(run_dir: pathlib.Path) -> int:
+    saved = json.loads((run_dir / "config.json").read_text())["config"]
+    return saved.get("devices", 1) // saved.get("seed_devices", 1)
+
+
+def _reshard_seeds(buffer, capacity: int, old: int, new: int):
+    """`replay.reshard` of every seed's buffer (a seeds-batched BufferState, on the host)."""
+    from srlar_jax import replay
+
+    per_seed = [replay.reshard(jax.tree.map(lambda x, i=i: np.asarray(x)[i], buffer),
+                               capacity, old, new)
+                for i in range(np.asarray(buffer.size).shape[0])]
+    return jax.tree.map(lambda *xs: np.stack(xs), *per_seed)
+
+
 def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
     if not (run_dir / "config.json").exists():
         raise UsageError(f"--resume {run_dir}: no run there (no config.json)")
@@ -124,7 +152,10 @@ def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
     if summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit"):
         raise UsageError(f"--resume {run_dir}: the run is complete (summary.json exists)")
     saved = json.loads((run_dir / "config.json").read_text())["config"]
-    diff = _config_diff(saved, dataclasses.asdict(cfg))
+    # A run may resume on another number of devices (the buffer is re-laid out).
+    diff = _config_diff({k: v for k, v in saved.items() if k not in _LAYOUT_FIELDS},
+                        {k: v for k, v in dataclasses.asdict(cfg).items()
+                         if k not in _LAYOUT_FIELDS})
     if diff:
         raise UsageError(f"--resume {run_dir}: the config differs from the run's: "
                          + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
@@ -231,6 +262,9 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
+    pre = _pre_parse(list(sys.argv[1:] if argv is None else argv))
+    # Before anything touches a device (parse asks for the backend).
+    parallel.initialize(pre.coordinator, pre.num_processes, pre.process_id)
     args, size_note = parse(argv)
     cfg = args.config
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
@@ -238,14 +272,22 @@ def _main(argv=None) -> int:
     # Everything that can refuse the run does so before the run directory is touched.
     if args.checkpoint_every < 1 or args.keep_checkpoints < 1:
         raise UsageError("--checkpoint-every and --keep-checkpoints must be >= 1")
+    try:
+        mesh = parallel.make_mesh(cfg) if cfg.devices > 1 else None
+    except parallel.DeviceError as e:
+        raise UsageError(str(e)) from None
     need = train_lib.memory_estimate(cfg)
     limit, where = train_lib.device_memory_limit()
-    if limit is not None and need["total"] > limit:
+    # Every device holds 1 / devices of the buffers and env states (all of them on a CPU,
+    # whose host devices share one memory).
+    per_device = need["total"] / (cfg.devices if jax.default_backend() != "cpu" else 1)
+    if limit is not None and per_device > limit:
         gib = lambda b: f"{b / 2**30:.1f} GiB"
         raise UsageError(
-            f"this run needs at least {gib(need['total'])} of device memory (replay buffer "
-            f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])}), more than "
-            f"the {gib(limit)} of {where}: lower --buffer-size, --num-envs or --num-seeds")
+            f"this run needs at least {gib(per_device)} of memory per device (replay buffer "
+            f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])} over "
+            f"{cfg.devices} device(s)), more than the {gib(limit)} of {where}: lower "
+            "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
     if cfg.phase == "recover" and args.init_from is not None:
         raise UsageError("--init-from is for the training phase; the recovery phase loads "
                          "pi_pre from --retrain.pretrained")
@@ -255,6 +297,7 @@ def _main(argv=None) -> int:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
+    main_process = jax.process_index() == 0  # writes the run directory
     if args.resume is not None:
         run_dir = pathlib.Path(args.resume)
         if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
@@ -262,7 +305,8 @@ def _main(argv=None) -> int:
         _check_resume(run_dir, cfg)
     else:
         run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
-        _prepare_run_dir(run_dir, args.overwrite)
+        if main_process:
+            _prepare_run_dir(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
             "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
             "init_from": args.init_from, "git_revision": _git_revision(),
@@ -275,7 +319,7 @@ def _main(argv=None) -> int:
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
           f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
 
-    trainer = train_lib.make_trainer(cfg, initial)
+    trainer = train_lib.make_trainer(cfg, initial, mesh)
     init, chunk = train_lib.compiled_seed_functions(trainer)
     keys = train_lib.seed_keys(cfg)
     ckpt_dir = run_dir / "checkpoints"
@@ -284,7 +328,17 @@ def _main(argv=None) -> int:
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], jax.eval_shape(init, keys))
-        rs = jax.tree.map(jax.numpy.asarray, rs)
+        old_shards = _saved_data_shards(run_dir)
+        if old_shards != cfg.data_shards:
+            rs = rs.replace(buffer=_reshard_seeds(rs.buffer, cfg.buffer_size, old_shards,
+                                                  cfg.data_shards))
+            config_json = json.loads((run_dir / "config.json").read_text())
+            config_json["config"].update({k: getattr(cfg, k) for k in _LAYOUT_FIELDS})
+            if main_process:
+                checkpoint.write_json(run_dir / "config.json", config_json)
+            print(f"  replay buffer re-laid out from {old_shards} to {cfg.data_shards} "
+                  "device shard(s)", flush=True)
+        rs = train_lib.place(trainer, rs)
         start_chunk = int(done[-1].name.split("_")[1])
         print(f"  resuming from {done[-1]} (chunk {start_chunk} of {cfg.num_chunks})", flush=True)
     else:
@@ -299,9 +353,10 @@ def _main(argv=None) -> int:
 
     csv_path = run_dir / "metrics.csv"
     writer = None
-    if args.resume is not None:
+    if args.resume is not None and main_process:
         _keep_csv_rows(csv_path, start_chunk)
-    ckpt_dir.mkdir(exist_ok=True)
+    if main_process:
+        ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
     t_train = time.time()
     stopped_early = False
@@ -313,7 +368,8 @@ def _main(argv=None) -> int:
             for old in committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
 
-    with open(csv_path, "a" if resumed_csv else "w", newline="") as f:
+    with open(csv_path if main_process else os.devnull, "a" if resumed_csv else "w",
+              newline="") as f:
         for c in range(start_chunk, cfg.num_chunks):
             if (args.time_limit is not None and chunk_times
                     and time.time() - t0 + chunk_times[-1] > args.time_limit):
@@ -324,7 +380,7 @@ def _main(argv=None) -> int:
                 break
             tc = time.time()
             rs, m = chunk(rs)
-            m = dict(jax.device_get(m))
+            m = dict(parallel.to_host(m))
             if pretrained_return:
                 # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
                 # normal-env return.
@@ -374,19 +430,22 @@ def _main(argv=None) -> int:
         last = {k: np.asarray([float(r[k]) for r in rows if int(r["chunk"]) == start_chunk])
                 for k in rows[-1] if "/" in k or k == "env_steps"}
     for final in ("policy", "pretrained"):  # left half-written by a kill at the very end
-        shutil.rmtree(run_dir / final, ignore_errors=True)
-    checkpoint.save_pytree(run_dir / "policy", rs.sac)
+        if main_process:
+            shutil.rmtree(run_dir / final, ignore_errors=True)
+    # On the host once (gathered from every process in a multi-host run).
+    final_sac, final_sero = parallel.to_host((rs.sac, rs.sero))
+    checkpoint.save_pytree(run_dir / "policy", final_sac)
     best = int(np.argmax(last["eval/return"]))
-    sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(rs.sero.variance_max[best])]}
-                 if rs.sero is not None else {})
-    export_pretrained(run_dir / "pretrained", rs.sac, best, {
+    sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(final_sero.variance_max[best])]}
+                 if final_sero is not None else {})
+    export_pretrained(run_dir / "pretrained", final_sac, best, {
         "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,
         "device_kind": devices[0].device_kind, "git_revision": _git_revision(),
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
         "sac": dataclasses.asdict(cfg.sac), "method": cfg.retrain.method, **sero_meta})
     if cfg.phase == "train" and cfg.retrain.method != "sero":
-        one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(rs.sac))
+        one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(final_sac))
         n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
         print(f"  anchor set of pi_pre: {n} state-action pairs with returns in "
               f"{run_dir / 'pretrained' / checkpoint.ANCHORS}", flush=True)

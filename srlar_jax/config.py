@@ -135,6 +135,13 @@ class Config:
     """Environments stepped in parallel (per seed)."""
     num_seeds: int = 1
     """Independent seeds, vmapped in one compiled program."""
+    devices: int = 1
+    """Devices the run is spread over (data parallel: each device steps num_envs / devices
+    envs of every seed, holds that share of the replay buffer and of each batch; networks
+    replicated, gradients averaged by the compiled step)."""
+    seed_devices: int = 1
+    """Of `devices`, how many the seeds are split over (the seeds axis on the device mesh);
+    the env batch is split over the other devices / seed_devices."""
     seed: int = 0
     """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i]."""
     total_env_steps: int = 20_000_000
@@ -164,6 +171,12 @@ class Config:
         validate(self)
 
     # --- derived sizes (no second source of truth) ---
+    @property
+    def data_shards(self) -> int:
+        """Devices each seed's env batch, buffer and batches are split over."""
+        return self.devices // self.seed_devices if _is_int(self.devices) and _is_int(
+            self.seed_devices) and self.seed_devices > 0 else 1
+
     @property
     def steps_per_iteration(self) -> int:
         return self.num_envs * self.unroll_length
@@ -248,9 +261,17 @@ def validate(c: Config) -> None:
              f"{c.steps_per_iteration}), got {c.buffer_size}")
     _require(c.min_replay_size <= c.buffer_size, "min_replay_size",
              f"must be <= buffer_size ({c.buffer_size}), got {c.min_replay_size}")
-    n_dev = jax.local_device_count()
-    _require(c.num_envs % n_dev == 0, "num_envs",
-             f"must be a multiple of the {n_dev} local devices, got {c.num_envs}")
+    _require_ints(c, ("devices", "seed_devices"))
+    _require(c.devices % c.seed_devices == 0, "seed_devices",
+             f"must divide devices ({c.devices}), got {c.seed_devices}")
+    _require(c.num_seeds % c.seed_devices == 0, "seed_devices",
+             f"must divide num_seeds ({c.num_seeds}), got {c.seed_devices}")
+    shards = c.data_shards
+    for name in ("num_envs", "num_eval_envs", "batch_size", "buffer_size"):
+        v = getattr(c, name)
+        _require(v % shards == 0, name,
+                 f"must be a multiple of the {shards} devices the env batch is split over "
+                 f"(devices / seed_devices = {c.devices} / {c.seed_devices}), got {v}")
     s = c.sac
     _require_finite(s, ("learning_rate", "alpha_learning_rate", "init_alpha"), "sac.")
     _require_in(s, "discount", 0.0, 1.0, "sac.")

@@ -24,10 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 from flax import struct
+from jax.sharding import Mesh
 
-from srlar_jax import envs, retrain, sero as sero_lib
+from srlar_jax import envs, parallel, replay, retrain, sero as sero_lib
 from srlar_jax.config import Config
-from srlar_jax.replay import BufferState, ReplayBuffer, Transition, flatten_time
+from srlar_jax.replay import BufferState, ReplayBuffer, Transition
 from srlar_jax.sac import SAC, SACState, make_sac
 
 # Python-side trace counts of the compiled functions: a test checks that a chunk is traced
@@ -72,6 +73,7 @@ class Trainer(NamedTuple):
     run_chunk: Callable[[RunState], tuple[RunState, dict]]  # one seed
     evaluate: Callable[[SACState, jax.Array], dict]
     retrainer: retrain.Retrainer | None
+    mesh: Mesh | None = None  # the device mesh the functions are laid out for
 
 
 def _all_finite(tree) -> jax.Array:
@@ -79,8 +81,13 @@ def _all_finite(tree) -> jax.Array:
                    ).astype(jnp.float32)
 
 
-def make_trainer(config: Config, initial_networks: dict | None = None) -> Trainer:
+def make_trainer(config: Config, initial_networks: dict | None = None,
+                 mesh: Mesh | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
+
+    `mesh` (`parallel.make_mesh`) splits the env batch, the buffer and the batches over its
+    "data" axis (sharding constraints in the functions; see `compiled_seed_functions`); None
+    is one device.
 
     `initial_networks` (a tree as `checkpoint.load_pretrained` returns: policy, critics,
     log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
@@ -117,7 +124,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
                                         sac, anchor_set) if recover else None)
     label_returns = recover and config.retrain.uses_aux_reward
-    buffer = ReplayBuffer(config.buffer_size)
+    shards = config.data_shards
+    buffer = ReplayBuffer(config.buffer_size, shards)
+    shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
@@ -138,7 +147,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
                     "true_return": jnp.sum(ep.true_ret * done),
                     "length": jnp.sum(ep.length * done),
                     "returned": jnp.sum(nstate.info["returned"] * done)}
-        nstate = envs.reset_where_done(done, start, nstate)
+        nstate = shard_data(envs.reset_where_done(done, start, nstate))
         ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
         return nstate, ep, tr, finished
 
@@ -168,7 +177,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         if label_returns:
             trs = retrainer.label_returns(sac_state, trs)
             rstate = retrainer.observe_returns(rstate, trs)
-        trs = flatten_time(trs)
+        trs = shard_data(replay.shard_rows(trs, shards))
         if config.sac.normalize_observations:
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
         return sac_state, rstate, sstate, buffer.add(buf, trs)
@@ -195,8 +204,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
                 reference_normalizer=initial_networks["normalizer"])
         rstate = retrainer.init(sac_state, k_ret) if recover else None
         sstate = sero.init(variance_max) if use_sero else None
-        start = v_reset(jax.random.split(k_env, n_envs))
+        start = shard_data(v_reset(jax.random.split(k_env, n_envs)))
         buf = buffer.init(example_transition())
+        buf = buf.replace(data=shard_data(buf.data))
 
         def prefill(carry, k):
             sac_state, rstate, sstate, buf, env_state, episodes = carry
@@ -218,7 +228,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
     def evaluate(sac_state: SACState, key) -> dict:
         """Deterministic-policy episodes from fresh resets; recovery figures included."""
         n = config.num_eval_envs
-        state = jax.vmap(env.reset)(jax.random.split(key, n))
+        state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
         zero = jnp.zeros(n)
         init = dict(alive=jnp.ones(n, bool), ret=zero, true_ret=zero, length=zero, vel=zero,
                     returned=state.info["returned"] > 0, steps_to_return=zero)
@@ -228,7 +238,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
             # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
             action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k,
                                 deterministic=True)
-            nstate = jax.vmap(env.step)(state, action)
+            nstate = shard_data(jax.vmap(env.step)(state, action))
             alive = acc["alive"]
             now_returned = nstate.info["returned"] > 0
             first_return = alive & now_returned & ~acc["returned"]
@@ -265,8 +275,11 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                k_store)
         g, b = config.grad_updates_per_iteration, config.batch_size
-        batches = jax.tree.map(lambda x: x.reshape((g, b) + x.shape[1:]),
-                               buffer.sample(buf, k_sample, g * b))
+        # g batches of b rows; with shards, rows [d b/S, (d+1) b/S) of each from ring d.
+        batches = jax.tree.map(
+            lambda x: x.reshape((shards, g, b // shards) + x.shape[1:]).swapaxes(0, 1).reshape(
+                (g, b) + x.shape[1:]), buffer.sample(buf, k_sample, g * b))
+        batches = shard_data(batches, axis=1)
         (sac_state, rstate), step_metrics = jax.lax.scan(
             sgd_step, (sac_state, rstate), (batches, jax.random.split(k_upd, g)))
         rs = RunState(sac_state, buf, env_state, episodes,
@@ -278,7 +291,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         TRACE_COUNTS["run_chunk"] += 1
         key, k_start, k_eval = jax.random.split(rs.key, 3)
         # Finished envs restart from these states; drawn anew each chunk for diversity.
-        start = v_reset(jax.random.split(k_start, n_envs))
+        start = shard_data(v_reset(jax.random.split(k_start, n_envs)))
         (rs, _), (sac_m, fin) = jax.lax.scan(iteration, (rs.replace(key=key), start), None,
                                              length=config.iterations_per_chunk)
         fin = jax.tree.map(jnp.sum, fin)
@@ -304,7 +317,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None) -> Traine
         })
         return rs, metrics
 
-    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer)
+    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh)
 
 
 def make_train(config: Config, initial_networks: dict | None = None
@@ -357,10 +370,35 @@ def seed_keys(config: Config) -> jax.Array:
     return jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
 
 
+def place(trainer: Trainer, run_state: RunState) -> RunState:
+    """A (host or device) seeds-batched RunState on the devices as `compiled_seed_functions`
+    lays it out: e.g. a restored checkpoint, before its first chunk."""
+    if trainer.mesh is None:
+        return jax.tree.map(jnp.asarray, run_state)
+    shardings = parallel.run_state_shardings(trainer.mesh, run_state)
+    return jax.tree.map(lambda x, s: jax.make_array_from_callback(
+        np.shape(x), s, lambda idx, x=x: np.asarray(x)[idx]), run_state, shardings)
+
+
 def compiled_seed_functions(trainer: Trainer):
-    """init and run_chunk vmapped over seeds and jitted; the run state is donated."""
-    init = jax.jit(jax.vmap(trainer.init))
-    chunk = jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0)
+    """init and run_chunk vmapped over seeds and jitted; the run state is donated.
+
+    With the trainer's mesh the run state is laid out by
+    `parallel.run_state_shardings` (seeds over "seeds"; envs and buffer rows over "data") and
+    stays so from chunk to chunk."""
+    mesh = trainer.mesh
+    if mesh is None:
+        return (jax.jit(jax.vmap(trainer.init)),
+                jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0))
+    v_init = jax.vmap(trainer.init, spmd_axis_name="seeds")
+    v_chunk = jax.vmap(trainer.run_chunk, spmd_axis_name="seeds")
+    keys = parallel.seeds_sharding(mesh)
+    shape = jax.eval_shape(v_init, jax.ShapeDtypeStruct(
+        (trainer.config.num_seeds, 2), jnp.uint32))
+    state = parallel.run_state_shardings(mesh, shape)
+    init = jax.jit(v_init, in_shardings=keys, out_shardings=state)
+    chunk = jax.jit(v_chunk, in_shardings=(state,), out_shardings=(state, keys),
+                    donate_argnums=0)
     return init, chunk
 
 

@@ -59,3 +59,88 @@ def test_add_checks_shapes_and_capacity():
         buf.add(state, {"obs": jnp.zeros((5, 3)), "flag": jnp.zeros(5, jnp.int32)})
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffer(0)
+
+
+@pytest.mark.parametrize("shards", [2, 3])
+def test_sharded_rings_match_separate_python_rings(shards):
+    """S shards behave as S independent rings, block d of every insert going to ring d."""
+    cap = 4 * shards
+    buf = ReplayBuffer(cap, num_shards=shards)
+    state = buf.init(_example())
+    add = jax.jit(buf.add)
+    rings = [[None] * 4 for _ in range(shards)]
+    pos = 0
+    counter = 0
+    for m in [1, 3, 2, 4, 1]:  # rows per shard
+        rows = np.arange(counter, counter + m * shards)
+        counter += m * shards
+        state = add(state, {"obs": jnp.asarray(np.stack([rows, rows, rows], 1), jnp.float32),
+                            "flag": jnp.asarray(rows, jnp.int32)})
+        for d in range(shards):
+            for j, r in enumerate(rows[d * m:(d + 1) * m]):
+                rings[d][(pos + j) % 4] = r
+        pos = (pos + m) % 4
+        assert int(state.insert_index) == pos
+        assert int(state.size) == sum(r is not None for ring in rings for r in ring)
+        for d, ring in enumerate(rings):
+            for i, r in enumerate(ring):
+                if r is not None:
+                    assert int(state.data["flag"][d * 4 + i]) == r
+    # Sampling: block d of the batch comes from ring d only.
+    batch = buf.sample(state, jax.random.PRNGKey(1), 600)
+    got = np.asarray(batch["flag"]).reshape(shards, -1)
+    for d, ring in enumerate(rings):
+        assert set(got[d]) == set(ring)
+
+
+def test_sharded_sampling_only_draws_valid_rows():
+    buf = ReplayBuffer(40, num_shards=4)
+    state = buf.add(buf.init(_example()), {"obs": jnp.zeros((8, 3)), "flag": jnp.arange(8) + 1})
+    flags = np.asarray(buf.sample(state, jax.random.PRNGKey(0), 4000)["flag"])
+    assert set(flags) == set(range(1, 9))  # never an unwritten row (flag 0)
+    with pytest.raises(ValueError, match="split into 4 shards"):
+        buf.sample(state, jax.random.PRNGKey(0), 6)
+    with pytest.raises(ValueError, match="divide the capacity"):
+        ReplayBuffer(10, num_shards=4)
+
+
+def test_shard_rows_puts_each_shards_envs_in_its_block():
+    from srlar_jax.replay import flatten_time, shard_rows
+
+    t, n, s = 3, 6, 2
+    x = jnp.arange(t * n).reshape(t, n)  # value = step * n + env
+    rows = np.asarray(shard_rows(x, s)).reshape(s, -1)
+    for d in range(s):
+        envs = {int(v) % n for v in rows[d]}
+        assert envs == set(range(d * n // s, (d + 1) * n // s))
+    np.testing.assert_array_equal(shard_rows(x, 1), flatten_time(x))
+
+
+@pytest.mark.parametrize("old,new,adds", [(4, 2, 3), (2, 4, 3), (4, 2, 9), (2, 3, 7), (1, 4, 2)])
+def test_reshard_keeps_the_newest_rows_in_age_order(old, new, adds):
+    from srlar_jax.replay import reshard
+
+    cap = 24
+    a, b = ReplayBuffer(cap, old), ReplayBuffer(cap, new)
+    state = a.init(_example())
+    per_add = old * 2
+    for i in range(adds):
+        rows = np.arange(i * per_add, (i + 1) * per_add)
+        state = a.add(state, {"obs": jnp.zeros((per_add, 3)), "flag": jnp.asarray(rows, jnp.int32)})
+    # Reference age of each valid row: the add it came in, then the step within its block.
+    moved = reshard(jax.device_get(state), cap, old, new)
+    assert int(moved.size) % new == 0 and int(moved.size) > int(state.size) - new
+    # Carry on adding to the new layout: it behaves as a ring of `new` shards, and every
+    # sampled row is a row that was written (flag 0 only appears if it was row 0 itself).
+    moved = jax.tree.map(jnp.asarray, moved)
+    rings = np.asarray(moved.data["flag"]).reshape(new, cap // new)
+    local = int(moved.size) // new
+    kept = rings[:, :local]
+    # Rows kept are the newest ones: all old valid rows with the largest flags.
+    valid_old = sorted(int(f) for f in np.asarray(state.data["flag"])[:])[-int(state.size):]
+    assert sorted(kept.ravel().tolist()) == valid_old[len(valid_old) - kept.size:]
+    # Age order within each new ring: non-decreasing add index.
+    assert np.all(np.diff(kept // per_add, axis=1) >= 0)
+    nxt = b.add(moved, {"obs": jnp.zeros((new, 3)), "flag": jnp.full((new,), 999, jnp.int32)})
+    assert int(nxt.size) == min(int(moved.size) + new, cap)
+    assert np.all(np.asarray(nxt.data["flag"]).reshape(new, -1)[:, int(moved.insert_index)] == 999)
