@@ -247,7 +247,8 @@ def _require_widths(obj, names, prefix=""):
 
 def validate(c: Config) -> None:
     """Raises `ConfigError` naming the first invalid field and its allowed range."""
-    _require(c.env in envs.TASKS, "env", f"unknown env {c.env!r}; known envs: {', '.join(envs.TASKS)}")
+    _require(c.env in envs.known_envs(), "env",
+             f"unknown env {c.env!r}; known envs: {', '.join(envs.known_envs())}")
     _require(c.phase in envs.PHASES, "phase", f"must be one of {', '.join(envs.PHASES)}, got {c.phase!r}")
     _require_ints(c, ("num_envs", "num_seeds", "total_env_steps", "episode_length",
                       "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",

@@ -347,11 +347,29 @@ _REGISTRY: dict[str, Callable[..., RecoveryEnv]] = {
     "ant": Ant, "halfcheetah": HalfCheetah, "hopper": Hopper, "walker2d": Walker2d}
 
 
+def known_envs() -> tuple[str, ...]:
+    """The paper's `TASKS` and every task added with `register`."""
+    return tuple(_REGISTRY)
+
+
+def register(name: str, env_class: Callable[..., RecoveryEnv], overwrite: bool = False) -> None:
+    """Adds a task: `env_class(phase=..., episode_length=...)` builds it (a `RecoveryEnv`
+    subclass: its model file (`xml`, a path relative to srlar_jax/assets or absolute), task
+    reward, observation, OOD predicate and spawn pose). Afterwards `make(name)`, `Config(env=
+    name, ...)` and the trainer accept it."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"an env name must be a non-empty string, got {name!r}")
+    if name in _REGISTRY and not overwrite:
+        raise ValueError(f"env {name!r} is already registered; pass overwrite=True to replace it")
+    _REGISTRY[name] = env_class
+    make.cache_clear()
+
+
 @functools.lru_cache(maxsize=None)
 def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH) -> RecoveryEnv:
-    """Builds task `name` (one of `TASKS`) in `phase` ("train" or "recover")."""
+    """Builds task `name` (one of `known_envs()`) in `phase` ("train" or "recover")."""
     if name not in _REGISTRY:
-        raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(TASKS)}")
+        raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(known_envs())}")
     return _REGISTRY[name](phase=phase, episode_length=episode_length)
 
 

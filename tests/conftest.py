@@ -1,5 +1,5 @@
 import os
 
-# Tests run on the CPU with small configs; keep XLA from grabbing every core's worth of threads
-# beyond what the machine has.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# MuJoCo picks its OpenGL backend when first imported: headless EGL (mesa on a CPU) for the
+# rendering tests, whichever test file imports mujoco first.
+os.environ.setdefault("MUJOCO_GL", "egl")

@@ -161,3 +161,21 @@ def test_unknown_env_and_phase_name_the_known_ones():
         envs.make("humanoid", "train")
     with pytest.raises(envs.UnknownEnvError, match="known phases: train, recover"):
         envs.make("ant", "retrain")
+
+
+def test_register_adds_a_task_everywhere_and_refuses_duplicates():
+    from srlar_jax import config as config_lib
+
+    class StrictHopper(envs.Hopper):
+        def is_ood(self, ps):
+            return ~(ps.x.pos[0, 2] > 0.8)
+
+    with pytest.raises(ValueError, match="already registered"):
+        envs.register("hopper", StrictHopper)
+    envs.register("strict_hopper_test", StrictHopper, overwrite=True)
+    assert "strict_hopper_test" in envs.known_envs()
+    cfg = config_lib.Config(env="strict_hopper_test", num_envs=4, batch_size=32, buffer_size=1000,
+                            min_replay_size=64)
+    assert cfg.env == "strict_hopper_test"
+    with pytest.raises(envs.UnknownEnvError, match="strict_hopper_test"):
+        envs.make("nope")
