@@ -368,6 +368,13 @@ def _main(argv=None) -> int:
             for old in committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
 
+    tb = None
+    if main_process:  # TensorBoard events beside the CSV: seed means, x = env steps per seed
+        from tensorboardX import SummaryWriter
+
+        resume_step = (int(float(list(csv.DictReader(open(csv_path, newline="")))[-1]["env_steps"]))
+                       if resumed_csv else None)
+        tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=resume_step, flush_secs=30)
     with open(csv_path if main_process else os.devnull, "a" if resumed_csv else "w",
               newline="") as f:
         for c in range(start_chunk, cfg.num_chunks):
@@ -400,6 +407,13 @@ def _main(argv=None) -> int:
             writer.writerows(rows)
             f.flush()
             os.fsync(f.fileno())
+            if tb is not None:
+                for k, v in m.items():
+                    if k != "env_steps":
+                        tb.add_scalar(k, float(np.mean(np.asarray(v))), steps)
+                tb.add_scalar("perf/env_steps_per_second", cfg.env_steps_per_chunk * cfg.num_seeds / dt,
+                              steps)
+                tb.flush()
             bad = [k.split("/", 1)[1] for k, v in m.items()
                    if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
             if bad:
@@ -425,6 +439,8 @@ def _main(argv=None) -> int:
                     line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
             print(line + f" | ETA {_fmt_time(eta)}", flush=True)
 
+    if tb is not None:
+        tb.close()
     if not last:  # resumed after the last chunk's checkpoint: its metrics are in the CSV
         rows = list(csv.DictReader(open(csv_path, newline="")))
         last = {k: np.asarray([float(r[k]) for r in rows if int(r["chunk"]) == start_chunk])

@@ -141,6 +141,9 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     assert "anchor set of pi_pre: 512 state-action pairs" in r.stdout
     assert checkpoint.saved_shapes(run / "pretrained" / "anchors")["obs"][0] == 512
     assert not list(run.rglob("*.tmp"))
+    # TensorBoard events beside the CSV, one scalar per metric per chunk.
+    events = list((run / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(events) == 1 and b"eval/return" in events[0].read_bytes()
 
 
 def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
