@@ -158,6 +158,13 @@ class Config:
     """Replay buffer capacity (transitions per seed)."""
     min_replay_size: int = 8192
     """Transitions collected with uniform random actions before training."""
+    prefill_action_repeat: int = 1
+    """Those random actions are each held for this many steps of an episode. Retraining's
+    full preset holds them for 5 and prefills 2^20 transitions (a whole episode per env at
+    Ant's 1024 envs): on the flipped Ant,
+    random actions held for 5 steps right it in ~20% of 1000-step episodes against ~2.5%
+    re-drawn every step, and no random episode returns within its first 64 steps
+    (experiments/results/2026-12-13-retrain/ant-flip-probe.md)."""
     num_evals: int = 20
     """Evaluations (and host visits: progress, metrics, checkpoint) over the run."""
     num_eval_envs: int = 128
@@ -254,6 +261,7 @@ def validate(c: Config) -> None:
                       "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",
                       "num_evals", "num_eval_envs"))
     _require_ints(c, ("min_replay_size",), minimum=0)
+    _require_ints(c, ("prefill_action_repeat",))
     _require(isinstance(c.seed, int), "seed", f"must be an integer, got {c.seed!r}")
     _require(c.batch_size <= c.buffer_size, "batch_size",
              f"must be <= buffer_size ({c.buffer_size}), got {c.batch_size}")
@@ -335,7 +343,8 @@ _DEMO = dict(num_envs=16, total_env_steps=16_000, batch_size=256, grad_updates_p
              episode_length=200, retrain=RetrainConfig(anchor_envs=8, anchor_steps=64))
 # Retraining: SeRO's budget is 1M env steps; MJX affords more. The demo on a CPU keeps the
 # pretrained networks and few envs.
-_RECOVER_FULL = dict(total_env_steps=10_000_000)
+_RECOVER_FULL = dict(total_env_steps=10_000_000, min_replay_size=1_048_576,
+                     prefill_action_repeat=5)
 _RECOVER_DEMO = dict(num_envs=8, total_env_steps=6_000, min_replay_size=512, batch_size=128,
                      episode_length=200, num_eval_envs=4, num_evals=3,
                      retrain=RetrainConfig(anchor_envs=8, anchor_steps=64,

@@ -151,21 +151,30 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
         return nstate, ep, tr, finished
 
-    def collect(sac_state, env_state, episodes, start, key, random_actions: bool):
-        """`unroll_length` steps of every env, by the policy or uniform random actions."""
+    repeat = config.prefill_action_repeat
+
+    def collect(sac_state, env_state, episodes, start, key, random_actions: bool, held=None):
+        """`unroll_length` steps of every env, by the policy or uniform random actions (each
+        held for `prefill_action_repeat` steps of its episode; `held` carries the actions
+        being held from one call to the next). Returns the last actions too."""
         def one(carry, k):
-            env_state, episodes = carry
+            env_state, episodes, held = carry
             if random_actions:
                 action = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
+                if repeat > 1:
+                    fresh = (env_state.info["steps"] % repeat) == 0
+                    action = jnp.where(fresh[:, None], action, held)
             else:
                 action = sac.policy(sac_state.policy_params, sac_state.normalizer,
                                     env_state.obs, k)
             env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
-            return (env_state, episodes), (tr, fin)
+            return (env_state, episodes, action), (tr, fin)
 
         keys = jax.random.split(key, config.unroll_length)
-        (env_state, episodes), (trs, fins) = jax.lax.scan(one, (env_state, episodes), keys)
-        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins)
+        held = jnp.zeros((n_envs, env.action_size)) if held is None else held
+        (env_state, episodes, held), (trs, fins) = jax.lax.scan(
+            one, (env_state, episodes, held), keys)
+        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held
 
     def store(sac_state, rstate, sstate, buf, trs, key):
         """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
@@ -209,18 +218,19 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         buf = buf.replace(data=shard_data(buf.data))
 
         def prefill(carry, k):
-            sac_state, rstate, sstate, buf, env_state, episodes = carry
+            sac_state, rstate, sstate, buf, env_state, episodes, held = carry
             k_col, k_store = jax.random.split(k)
-            env_state, episodes, trs, _ = collect(sac_state, env_state, episodes, start, k_col,
-                                                  random_actions=True)
+            env_state, episodes, trs, _, held = collect(sac_state, env_state, episodes, start,
+                                                        k_col, random_actions=True, held=held)
             sac_state, rstate, sstate, buf = store(sac_state, rstate, sstate, buf, trs, k_store)
-            return (sac_state, rstate, sstate, buf, env_state, episodes), None
+            return (sac_state, rstate, sstate, buf, env_state, episodes, held), None
 
-        carry = (sac_state, rstate, sstate, buf, start, EpisodeStats.zeros(n_envs))
+        carry = (sac_state, rstate, sstate, buf, start, EpisodeStats.zeros(n_envs),
+                 jnp.zeros((n_envs, env.action_size)))
         n_pre = config.prefill_iterations
         if n_pre:
             carry, _ = jax.lax.scan(prefill, carry, jax.random.split(k_pre, n_pre))
-        sac_state, rstate, sstate, buf, env_state, _ = carry
+        sac_state, rstate, sstate, buf, env_state, _, _ = carry
         steps = jnp.asarray(n_pre * config.steps_per_iteration, jnp.int32)
         return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key, rstate,
                         sstate)
@@ -270,8 +280,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     def iteration(carry, _):
         rs, start = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
-        env_state, episodes, trs, fin = collect(rs.sac, rs.env_state, rs.episodes, start, k_col,
-                                                random_actions=False)
+        env_state, episodes, trs, fin, _ = collect(rs.sac, rs.env_state, rs.episodes, start,
+                                                   k_col, random_actions=False)
         sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                k_store)
         g, b = config.grad_updates_per_iteration, config.batch_size

@@ -273,3 +273,19 @@ def test_memory_estimate_and_refusal_before_allocation(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "needs at least" in r.stderr and "replay buffer" in r.stderr and "--buffer-size" in r.stderr
     assert not run.exists()
+
+
+def test_prefill_holds_each_random_action_for_its_repeat():
+    cfg = config_lib.preset("hopper", "demo", "train", num_envs=4, min_replay_size=24,
+                            total_env_steps=400, num_evals=2, episode_length=100,
+                            batch_size=8, buffer_size=1000, prefill_action_repeat=3,
+                            sac=SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
+    trainer = train.make_trainer(cfg)
+    rs = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    n = int(rs.buffer.size)
+    assert n == 24
+    a = np.asarray(rs.buffer.data.action[:n]).reshape(n // 4, 4, -1)  # (step, env, action)
+    for t in range(a.shape[0]):
+        np.testing.assert_array_equal(a[t], a[3 * (t // 3)])  # held within a block of 3
+    assert np.all(np.abs(a[3] - a[0]) > 0)  # and drawn anew for the next block
+    assert np.all(np.abs(a) <= 1)
