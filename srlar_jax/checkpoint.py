@@ -76,7 +76,7 @@ def save_pytree(path, tree: Any) -> None:
         ckptr.wait_until_finished()
 
 
-def _path_str(kp) -> str:
+def key_path_str(kp) -> str:
     """A key path as "a/0/b", the same for a dataclass field, a dict key and a list index
     (orbax's metadata tree stores dataclasses and tuples as dicts and lists)."""
     parts = []
@@ -97,7 +97,7 @@ def _saved_shapes(ckptr, path) -> dict[str, tuple]:
         raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
     meta_tree = getattr(meta, "item_metadata", meta)
     meta_tree = getattr(meta_tree, "tree", meta_tree)
-    return {_path_str(kp): tuple(m.shape) for kp, m in
+    return {key_path_str(kp): tuple(m.shape) for kp, m in
             jax.tree_util.tree_flatten_with_path(meta_tree)[0]}
 
 
@@ -117,7 +117,7 @@ def restore_pytree(path, target: Any) -> Any:
         raise CheckpointError(f"no checkpoint at {path}")
     with ocp.StandardCheckpointer() as ckptr:
         saved = _saved_shapes(ckptr, path)
-        wanted = {_path_str(kp): _EMPTY_STAND_IN if _is_empty(x) else tuple(np.shape(x))
+        wanted = {key_path_str(kp): _EMPTY_STAND_IN if _is_empty(x) else tuple(np.shape(x))
                   for kp, x in jax.tree_util.tree_flatten_with_path(target)[0]}
         problems = []
         for k in sorted(set(saved) | set(wanted)):

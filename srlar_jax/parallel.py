@@ -25,6 +25,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from srlar_jax import checkpoint
 from srlar_jax.config import Config
 
 AXES = ("seeds", "data")
@@ -78,20 +79,10 @@ def constrain(mesh: Mesh | None, tree: Any, axis: int = 0) -> Any:
 _SPLIT = ("env_state", "episodes", "buffer/data")
 
 
-def _path(kp) -> str:
-    parts = []
-    for k in kp:
-        for attr in ("name", "key", "idx"):
-            if hasattr(k, attr):
-                parts.append(str(getattr(k, attr)))
-                break
-    return "/".join(parts)
-
-
 def run_state_shardings(mesh: Mesh, run_state_shape: Any) -> Any:
     """A NamedSharding per leaf of a seeds-batched RunState (as `jax.eval_shape` gives it)."""
     def one(kp, leaf):
-        path = _path(kp)
+        path = checkpoint.key_path_str(kp)
         split = any(path == f or path.startswith(f + "/") for f in _SPLIT) and leaf.ndim >= 2
         return NamedSharding(mesh, P("seeds", "data") if split else P("seeds"))
 
