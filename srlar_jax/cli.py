@@ -321,7 +321,7 @@ def _main(argv=None) -> int:
 
     trainer = train_lib.make_trainer(cfg, initial, mesh)
     init, chunk = train_lib.compiled_seed_functions(trainer)
-    keys = train_lib.seed_keys(cfg)
+    keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
     done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()

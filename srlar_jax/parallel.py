@@ -42,6 +42,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     With no arguments it is called only when a cluster launcher's environment says the job
     has several processes (SLURM's SLURM_NTASKS > 1, or JAX_COORDINATOR_ADDRESS set), and
     JAX reads the rest from that environment."""
+    # Collectives between CPU processes (tests, CPU clusters); no effect on GPU/TPU clients.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if coordinator is None and num_processes is None and process_id is None:
         if int(os.environ.get("SLURM_NTASKS", "1")) <= 1 and not os.environ.get(
                 "JAX_COORDINATOR_ADDRESS"):
@@ -100,4 +102,16 @@ def to_host(tree: Any) -> Any:
         return jax.device_get(tree)
     from jax.experimental import multihost_utils
 
-    return multihost_utils.process_allgather(tree, tiled=True)
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return multihost_utils.process_allgather(x, tiled=True)
+        return np.asarray(x)  # already whole on this process
+
+    return jax.tree.map(one, tree)
+
+
+def global_array(x, sharding: NamedSharding) -> jax.Array:
+    """The same host value on every process, as one array laid out by `sharding` (each
+    process fills its own devices' parts)."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])

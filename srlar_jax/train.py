@@ -376,8 +376,11 @@ def device_memory_limit() -> tuple[int | None, str]:
         return None, "unknown"
 
 
-def seed_keys(config: Config) -> jax.Array:
-    return jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+def seed_keys(config: Config, mesh: Mesh | None = None) -> jax.Array:
+    """The seeds' PRNG keys; with a mesh, laid out over its "seeds" axis (a multi-host jit
+    takes global arrays only)."""
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+    return keys if mesh is None else parallel.global_array(keys, parallel.seeds_sharding(mesh))
 
 
 def place(trainer: Trainer, run_state: RunState) -> RunState:
@@ -386,8 +389,7 @@ def place(trainer: Trainer, run_state: RunState) -> RunState:
     if trainer.mesh is None:
         return jax.tree.map(jnp.asarray, run_state)
     shardings = parallel.run_state_shardings(trainer.mesh, run_state)
-    return jax.tree.map(lambda x, s: jax.make_array_from_callback(
-        np.shape(x), s, lambda idx, x=x: np.asarray(x)[idx]), run_state, shardings)
+    return jax.tree.map(parallel.global_array, run_state, shardings)
 
 
 def compiled_seed_functions(trainer: Trainer):
