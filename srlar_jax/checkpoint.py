@@ -58,15 +58,16 @@ def _is_empty(x) -> bool:
 
 
 def save_pytree(path, tree: Any) -> None:
+    """Writes `tree` to `path` (which must not exist). In a multi-host job every process
+    calls it (multi-host arrays are gathered) and process 0 writes."""
     path = pathlib.Path(path).absolute()
-    if path.exists():
-        raise CheckpointError(f"checkpoint {path} already exists; refusing to overwrite it")
     from srlar_jax import parallel  # noqa: PLC0415 (parallel imports config, config envs)
 
-    # Gathered to the host on every process (a multi-host array included); process 0 writes.
     host = parallel.to_host(tree)
     if jax.process_index() != 0:
         return
+    if path.exists():
+        raise CheckpointError(f"checkpoint {path} already exists; refusing to overwrite it")
     tree = jax.tree.map(lambda x: np.zeros(_EMPTY_STAND_IN, np.asarray(x).dtype)
                         if _is_empty(x) else x, host)
     only_here = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})

@@ -406,7 +406,8 @@ def _main(argv=None) -> int:
                     writer.writeheader()
             writer.writerows(rows)
             f.flush()
-            os.fsync(f.fileno())
+            if main_process:
+                os.fsync(f.fileno())
             if tb is not None:
                 for k, v in m.items():
                     if k != "env_steps":

@@ -121,6 +121,13 @@ class RecoveryEnv(PipelineEnv):
         path = ASSETS / self.xml
         self.mj_model = mujoco.MjModel.from_xml_path(str(path))
         sys = mjcf.load_model(self.mj_model)
+        if jax.process_count() > 1:
+            # mjx.put_model (inside load_model) places the model on the *global* device 0,
+            # which other processes of a multi-host job cannot address: place it locally.
+            from mujoco import mjx
+
+            local = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+            sys = sys.replace(**vars(local))
         if self.mjx_opt:
             sys = sys.tree_replace({f"opt.{k}": v for k, v in self.mjx_opt.items()})
         super().__init__(sys=sys, backend="mjx", n_frames=self.n_frames)

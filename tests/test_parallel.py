@@ -132,3 +132,27 @@ def test_cli_runs_on_4_devices_and_resumes_on_2(tmp_path):
     assert json.loads((run / "config.json").read_text())["config"]["devices"] == 2
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3  # header + one row per chunk (one seed)
+
+
+def test_cli_runs_as_two_processes_of_two_devices(tmp_path):
+    """Multi-host on one machine: 2 processes x 2 host devices (gloo collectives), one
+    coordinator; process 0 writes the run directory."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    run = tmp_path / "run"
+    two = {**FOUR, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "srlar_jax.train", *TINY, "--devices", "4", "--coordinator",
+         f"localhost:{port}", "--num-processes", "2", "--process-id", str(i), "--run-dir", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=two) for i in range(2)]
+    outs = [p.communicate(timeout=900)[0] for p in procs]
+    for p, out in zip(procs, outs):
+        assert p.returncode == 0, out[-3000:]
+    assert all("4 cpu device(s)" in out and "[chunk 3/3]" in out for out in outs)
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3  # written once, by process 0
+    assert (run / "policy").is_dir() and (run / "pretrained" / "anchors").is_dir()
+    assert json.loads((run / "summary.json").read_text())["chunks_completed"] == 3
