@@ -235,9 +235,10 @@ def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     return tree, meta
 
 
-def parse(argv=None) -> tuple[Args, str]:
+def parse(argv=None, pre=None) -> tuple[Args, str]:
+    """(Args, the size note); `pre` is `_pre_parse(argv)` if the caller already has it."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    pre = _pre_parse(argv)
+    pre = pre or _pre_parse(argv)
     if pre.env not in envs.TASKS:
         raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
     if pre.size not in ("auto", "full", "demo"):
@@ -265,7 +266,7 @@ def _main(argv=None) -> int:
     pre = _pre_parse(list(sys.argv[1:] if argv is None else argv))
     # Before anything touches a device (parse asks for the backend).
     parallel.initialize(pre.coordinator, pre.num_processes, pre.process_id)
-    args, size_note = parse(argv)
+    args, size_note = parse(argv, pre)
     cfg = args.config
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
 
@@ -408,12 +409,12 @@ def _main(argv=None) -> int:
             f.flush()
             if main_process:
                 os.fsync(f.fileno())
+            sps = cfg.env_steps_per_chunk * cfg.num_seeds / dt
             if tb is not None:
                 for k, v in m.items():
                     if k != "env_steps":
                         tb.add_scalar(k, float(np.mean(np.asarray(v))), steps)
-                tb.add_scalar("perf/env_steps_per_second", cfg.env_steps_per_chunk * cfg.num_seeds / dt,
-                              steps)
+                tb.add_scalar("perf/env_steps_per_second", sps, steps)
                 tb.flush()
             bad = [k.split("/", 1)[1] for k, v in m.items()
                    if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
@@ -425,7 +426,6 @@ def _main(argv=None) -> int:
                 return 3
             if (c + 1) % args.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
                 save_checkpoint(c + 1)
-            sps = cfg.env_steps_per_chunk * cfg.num_seeds / dt
             eta = np.mean(chunk_times[1:] or chunk_times) * (cfg.num_chunks - c - 1)
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}

@@ -115,18 +115,24 @@ class ReplayBuffer:
         return BufferState(jax.tree.map(write, state.data, batch), (state.insert_index + m) % cap,
                            jnp.minimum(state.size + n, self.capacity))
 
-    def sample(self, state: BufferState, key: jax.Array, batch_size: int) -> Any:
+    def sample(self, state: BufferState, key: jax.Array, batch_size: int,
+               num_batches: int | None = None) -> Any:
         """`batch_size` rows drawn uniformly, with replacement, from the valid rows (with S
-        shards: block d of batch_size / S rows from ring d)."""
-        s = self.num_shards
+        shards: block d of batch_size / S rows from ring d). With `num_batches`, that many
+        such batches at once, stacked on a leading axis (one draw of all their rows)."""
+        s, n = self.num_shards, num_batches or 1
         if batch_size % s:
             raise ValueError(f"a batch of {batch_size} does not split into {s} shards")
+        total = n * batch_size
         local = jnp.maximum(state.size // s, 1)
-        idx = jax.random.randint(key, (batch_size,), 0, local).reshape(s, batch_size // s)
+        idx = jax.random.randint(key, (total,), 0, local).reshape(s, total // s)
 
         def take(d):
             rows = jax.vmap(lambda ring, i: ring[i])(self._split(d, "the buffer"), idx)
-            return rows.reshape((batch_size,) + d.shape[1:])
+            # (S, n * b/S) -> (n, S, b/S) -> (n, b): batch j holds b/S rows of every ring.
+            rows = rows.reshape((s, n, batch_size // s) + d.shape[1:]).swapaxes(0, 1)
+            rows = rows.reshape((n, batch_size) + d.shape[1:])
+            return rows if num_batches is not None else rows[0]
 
         return jax.tree.map(take, state.data)
 

@@ -285,11 +285,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                k_store)
         g, b = config.grad_updates_per_iteration, config.batch_size
-        # g batches of b rows; with shards, rows [d b/S, (d+1) b/S) of each from ring d.
-        batches = jax.tree.map(
-            lambda x: x.reshape((shards, g, b // shards) + x.shape[1:]).swapaxes(0, 1).reshape(
-                (g, b) + x.shape[1:]), buffer.sample(buf, k_sample, g * b))
-        batches = shard_data(batches, axis=1)
+        batches = shard_data(buffer.sample(buf, k_sample, b, num_batches=g), axis=1)
         (sac_state, rstate), step_metrics = jax.lax.scan(
             sgd_step, (sac_state, rstate), (batches, jax.random.split(k_upd, g)))
         rs = RunState(sac_state, buf, env_state, episodes,

@@ -91,6 +91,17 @@ def test_sharded_rings_match_separate_python_rings(shards):
     got = np.asarray(batch["flag"]).reshape(shards, -1)
     for d, ring in enumerate(rings):
         assert set(got[d]) == set(ring)
+    # Several batches at once: the same layout in every batch, and the same draws as one call
+    # of all their rows would give (batch j = rows [j b/S, (j+1) b/S) of each ring's block).
+    many = buf.sample(state, jax.random.PRNGKey(2), 60 * shards, num_batches=5)
+    assert many["flag"].shape == (5, 60 * shards) and many["obs"].shape == (5, 60 * shards, 3)
+    flat = np.asarray(buf.sample(state, jax.random.PRNGKey(2), 300 * shards)["flag"])
+    flat = flat.reshape(shards, 5, 60).swapaxes(0, 1).reshape(5, -1)
+    np.testing.assert_array_equal(many["flag"], flat)
+    for j in range(5):
+        blocks = np.asarray(many["flag"][j]).reshape(shards, -1)
+        for d, ring in enumerate(rings):
+            assert set(blocks[d]) <= set(ring)
 
 
 def test_sharded_sampling_only_draws_valid_rows():
