@@ -80,6 +80,11 @@ class RetrainConfig:
     (experiments/probe_pi_pre_ood.py); holding pi there kept its entropy at about -137 (target
     -8), so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
     experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading."""
+    reset_temperature: bool = False
+    """Start retraining at alpha = sac.init_alpha instead of pi_pre's learnt temperature (the
+    paper does not say; SeRO always resets it). The shipped Ant pi_pre's alpha is about 0.05
+    and its flipped-state actions are saturated, so without a reset it hardly explores where
+    it has to (experiments/results/2026-12-13-retrain/ant-flip-probe.md)."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max]."""
     num_positive_bins: int = 2

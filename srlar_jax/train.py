@@ -92,6 +92,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     `initial_networks` (a tree as `checkpoint.load_pretrained` returns: policy, critics,
     log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
     states start fresh and the buffer is prefilled with random actions as in a new run.
+    `retrain.reset_temperature` leaves the log-alpha out (alpha starts at sac.init_alpha).
     Method "sero" retrains as SeRO does: only the policy (and its normaliser) is loaded, unless
     `retrain.sero.load_critic`, and `initial_networks["sero_variance_max"]` (the training
     phase's m_j) is required. `initial_networks["anchor_set"]` (optional, a
@@ -115,6 +116,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         keep = ["policy_params", "normalizer"] + (
             ["q_params", "target_q_params"] if r.sero.load_critic else [])
         initial_networks = {k: initial_networks[k] for k in keep}
+    elif recover and r.reset_temperature:
+        initial_networks.pop("log_alpha", None)
     kl_beta = r.kl_beta if recover and r.uses_kl else 0.0
     sac = make_sac(obs_size, env.action_size, dataclasses.replace(
         config.sac, kl_beta=kl_beta, kl_where=r.kl_where,

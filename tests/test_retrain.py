@@ -111,3 +111,15 @@ def test_a_saved_anchor_set_replaces_the_rollout():
     rstate = retrain.make_retrainer(cfg, env, sac, saved).init(state, jax.random.PRNGKey(2))
     jax.tree.map(np.testing.assert_array_equal, rstate.anchor_set, saved)
     assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())
+
+
+@pytest.mark.parametrize("reset", [False, True])
+def test_reset_temperature_starts_at_init_alpha(reset):
+    cfg = _tiny("srlar")
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain, reset_temperature=reset))
+    pre = {**_pi_pre(cfg), "log_alpha": np.log(np.float32(0.05))}
+    rs = jax.jit(train.make_trainer(cfg, pre).init)(jax.random.PRNGKey(0))
+    expected = cfg.sac.init_alpha if reset else 0.05
+    np.testing.assert_allclose(np.exp(float(rs.sac.log_alpha)), expected, rtol=1e-6)
+    # The rest of pi_pre is loaded either way.
+    jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
