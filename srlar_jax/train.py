@@ -64,6 +64,15 @@ class RunState:
     sero: Any = None  # sero.SeroState for method "sero" (both phases), else None
 
 
+class Stages(NamedTuple):
+    """The pieces of one training iteration, as `run_chunk` calls them (one seed), for timing
+    each apart (experiments/profile_step.py)."""
+    collect: Callable  # (sac_state, env_state, episodes, start, key) -> (env_state, episodes, trs, finished)
+    store: Callable  # (sac_state, rstate, sstate, buf, trs, key) -> (sac_state, rstate, sstate, buf)
+    sample: Callable  # (buf, key) -> grad_updates_per_iteration batches, stacked
+    update: Callable  # (sac_state, rstate, batch, key) -> (sac_state, rstate, metrics): one step
+
+
 class Trainer(NamedTuple):
     config: Config
     env: envs.RecoveryEnv
@@ -74,6 +83,7 @@ class Trainer(NamedTuple):
     evaluate: Callable[[SACState, jax.Array], dict]
     retrainer: retrain.Retrainer | None
     mesh: Mesh | None = None  # the device mesh the functions are laid out for
+    stages: Stages | None = None
 
 
 def _all_finite(tree) -> jax.Array:
@@ -280,6 +290,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             / jnp.maximum(jnp.sum(returned), 1.0),
         }
 
+    def sample(buf, key):
+        g, b = config.grad_updates_per_iteration, config.batch_size
+        return shard_data(buffer.sample(buf, key, b, num_batches=g), axis=1)
+
     def iteration(carry, _):
         rs, start = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
@@ -287,10 +301,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                                                    k_col, random_actions=False)
         sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                k_store)
-        g, b = config.grad_updates_per_iteration, config.batch_size
-        batches = shard_data(buffer.sample(buf, k_sample, b, num_batches=g), axis=1)
+        batches = sample(buf, k_sample)
         (sac_state, rstate), step_metrics = jax.lax.scan(
-            sgd_step, (sac_state, rstate), (batches, jax.random.split(k_upd, g)))
+            sgd_step, (sac_state, rstate),
+            (batches, jax.random.split(k_upd, config.grad_updates_per_iteration)))
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         return (rs, start), (jax.tree.map(jnp.mean, step_metrics), fin)
@@ -326,7 +340,15 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         })
         return rs, metrics
 
-    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh)
+    def update(sac_state, rstate, batch, key):
+        (sac_state, rstate), m = sgd_step((sac_state, rstate), (batch, key))
+        return sac_state, rstate, m
+
+    stages = Stages(
+        lambda sac_state, env_state, episodes, start, key: collect(
+            sac_state, env_state, episodes, start, key, random_actions=False)[:4],
+        store, sample, update)
+    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages)
 
 
 def make_train(config: Config, initial_networks: dict | None = None
