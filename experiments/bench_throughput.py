@@ -354,14 +354,20 @@ def summarize_brax(records: list[dict]) -> dict:
 # 2b. Our SAC trainer.
 
 
-def our_config(args, num_seeds: int):
+def our_config(args, num_seeds: int, method: str = "sac"):
+    """Our trainer at the benchmark's settings: the training phase (method "sac") or SRL-AR
+    retraining (method "srlar": phase recover from the shipped pi_pre, same SAC settings)."""
     from srlar_jax import config as config_lib
     from srlar_jax.sac import SACConfig
 
     # Brax's num_evals counts its initial eval at step 0; it then splits training into
     # num_evals - 1 epochs, each followed by an eval. Our chunks are that: num_evals - 1 chunks.
+    phase = "train" if method == "sac" else "recover"
+    base = config_lib.preset("ant", "full", phase=phase)
     return config_lib.preset(
-        "ant", "full", phase="train", num_envs=args.sac_num_envs, num_seeds=num_seeds,
+        "ant", "full", phase=phase, num_envs=args.sac_num_envs, num_seeds=num_seeds,
+        retrain=dataclasses.replace(base.retrain, method=method),
+        prefill_action_repeat=base.prefill_action_repeat,
         batch_size=args.sac_batch, grad_updates_per_iteration=args.grad_updates,
         total_env_steps=args.sac_steps, min_replay_size=args.min_replay_size,
         buffer_size=args.max_replay_size, num_evals=max(args.num_evals - 1, 1),
@@ -371,12 +377,14 @@ def our_config(args, num_seeds: int):
                       policy_hidden=tuple(args.hidden), critic_hidden=tuple(args.hidden)))
 
 
-def bench_our_sac(args, num_seeds: int) -> dict:
-    from srlar_jax import train as train_lib
+def bench_our_sac(args, num_seeds: int, method: str = "sac") -> dict:
+    from srlar_jax import cli, train as train_lib
 
-    cfg = our_config(args, num_seeds)
+    cfg = our_config(args, num_seeds, method)
     t0 = time.perf_counter()
-    trainer = train_lib.make_trainer(cfg)
+    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+               if cfg.phase == "recover" else None)
+    trainer = train_lib.make_trainer(cfg, initial)
     init, chunk = train_lib.compiled_seed_functions(trainer)
     keys = train_lib.seed_keys(cfg)
     t1 = time.perf_counter()
@@ -408,7 +416,7 @@ def bench_our_sac(args, num_seeds: int) -> dict:
         steps0 = chunks[0]["env_steps"] - cfg.prefill_iterations * cfg.steps_per_iteration
         steady = steps0 * num_seeds / chunks[0]["seconds"]
     del rs
-    return {"num_seeds": num_seeds, "config": dataclasses.asdict(cfg),
+    return {"num_seeds": num_seeds, "method": method, "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t3 - t2,
             "time_to_first_step": t3 - t0, "total_seconds": total,
             "steady_env_steps_per_second": steady,
@@ -454,13 +462,15 @@ def sac_table(brax: dict | None, ours: list[dict]) -> str:
                      f"{_fmt(brax['steady_training_sps_brax'], ',.0f')}; Brax's time to first "
                      "step is estimated from its callbacks (see summarize_brax).")
     for r in ours:
+        what = ("srlar_jax SAC" if r.get("method", "sac") == "sac"
+                else f"srlar_jax {r['method']} retraining")
         if "error" in r:
-            lines.append(f"| srlar_jax SAC, {r['num_seeds']} seed(s) | failed: "
+            lines.append(f"| {what}, {r['num_seeds']} seed(s) | failed: "
                          f"{r['error'][:60]} | | | | |")
             continue
         sps = r["steady_env_steps_per_second"]
         ratio = sps / base if base else None
-        lines.append(f"| srlar_jax SAC, {r['num_seeds']} seed(s) | {_fmt(sps, ',.0f')} | "
+        lines.append(f"| {what}, {r['num_seeds']} seed(s) | {_fmt(sps, ',.0f')} | "
                      f"{_fmt(ratio, '.2f')} | {_fmt(r['time_to_first_step'])} | "
                      f"{_fmt(r['total_seconds'])} | {_fmt(r['final_eval_return'])} |")
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes)
@@ -512,6 +522,9 @@ def parse_args(argv=None):
     g.add_argument("--num-eval-envs", type=int, default=128, help="Episodes per evaluation.")
     g.add_argument("--seeds", type=int, nargs="+", default=[1],
                    help="Numbers of vmapped seeds our trainer is timed with.")
+    g.add_argument("--srlar-seeds", type=int, nargs="*", default=[],
+                   help="Numbers of vmapped seeds our SRL-AR retraining (phase recover from the "
+                        "shipped Ant pi_pre, same settings) is timed with; none by default.")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     return p.parse_args(argv)
@@ -572,6 +585,19 @@ def main(argv=None) -> int:
             result["memory"][f"after_our_sac_{n}_seeds"] = memory_snapshot()
             result["our_sac"] = ours_res
             save()
+    for n in args.srlar_seeds:
+        log(f"== our SRL-AR retraining, {n} seed(s)")
+        try:
+            r = bench_our_sac(args, n, "srlar")
+        except Exception as e:
+            r = {"num_seeds": n, "method": "srlar", "error": f"{type(e).__name__}: {e}",
+                 "traceback": traceback.format_exc()}
+            log(f"  FAILED: {r['traceback']}")
+        ours_res.append(r)
+        release_memory()
+        result["memory"][f"after_our_srlar_{n}_seeds"] = memory_snapshot()
+        result["our_sac"] = ours_res
+        save()
 
     result["total_seconds"] = time.perf_counter() - t_all
     peak = (memory_snapshot() or {}).get("peak_bytes_in_use")
