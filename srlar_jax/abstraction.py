@@ -6,7 +6,8 @@
 - `ReturnRange`, `bin_index`, `is_positive`: K equal-width bins over running return extremes
   kept on the device; B+ is the top `num_positive_bins` bins, B- the rest.
 - `pair_labels`: y = 1[bin(s1, a1) != bin(s2, a2)] (Algorithm 1).
-- `make_contrastive_loss`: the hierarchical contrastive loss of Eq. 1.
+- `make_contrastive_loss`: the hierarchical contrastive loss of Eq. 1
+  (`make_permuted_contrastive_loss`: the same on pairs within one set, encoded once).
 
 These are pure functions, used by the retraining step and importable on their own.
 """
@@ -91,6 +92,22 @@ def distance(x, y, kind: Distance = "euclidean"):
     raise ValueError(f"unknown distance {kind!r}; known: euclidean, cosine")
 
 
+def _pair_loss(params, discriminator, phi1, phi2, bins1, bins2, pos1, pos2, lambda1, lambda2,
+               dis):
+    w = discriminator.apply(params["discriminator"], phi1, phi2)
+    y = pair_labels(bins1, bins2)
+    discrimination = jnp.mean((w - y) ** 2)
+    d = distance(phi1, phi2, dis)
+    both = (pos1 & pos2).astype(jnp.float32)
+    cross = (pos1 ^ pos2).astype(jnp.float32)
+    pull = jnp.sum(d * both) / jnp.maximum(jnp.sum(both), 1.0)
+    push = jnp.sum(d * cross) / jnp.maximum(jnp.sum(cross), 1.0)
+    total = discrimination + lambda1 * pull - lambda2 * push
+    acc = jnp.mean((w > 0.5) == (y > 0.5))
+    return total, {"encoder/discrimination": discrimination, "encoder/pull": pull,
+                   "encoder/push": push, "encoder/w_accuracy": acc}
+
+
 def make_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float,
                           dis: Distance = "euclidean") -> Callable:
     """Eq. 1: E[(w(phi1, phi2) - y)^2] + lambda1 dis(phi+, phi+) - lambda2 dis(phi+, phi-).
@@ -103,17 +120,25 @@ def make_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float
         """params = {"encoder": ..., "discriminator": ...}; returns (loss, metrics)."""
         phi1 = encoder.apply(params["encoder"], obs1, act1)
         phi2 = encoder.apply(params["encoder"], obs2, act2)
-        w = discriminator.apply(params["discriminator"], phi1, phi2)
-        y = pair_labels(bins1, bins2)
-        discrimination = jnp.mean((w - y) ** 2)
-        d = distance(phi1, phi2, dis)
-        both = (pos1 & pos2).astype(jnp.float32)
-        cross = (pos1 ^ pos2).astype(jnp.float32)
-        pull = jnp.sum(d * both) / jnp.maximum(jnp.sum(both), 1.0)
-        push = jnp.sum(d * cross) / jnp.maximum(jnp.sum(cross), 1.0)
-        total = discrimination + lambda1 * pull - lambda2 * push
-        acc = jnp.mean((w > 0.5) == (y > 0.5))
-        return total, {"encoder/discrimination": discrimination, "encoder/pull": pull,
-                       "encoder/push": push, "encoder/w_accuracy": acc}
+        return _pair_loss(params, discriminator, phi1, phi2, bins1, bins2, pos1, pos2,
+                          lambda1, lambda2, dis)
+
+    return loss
+
+
+def make_permuted_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float,
+                                   dis: Distance = "euclidean") -> Callable:
+    """Eq. 1 on the pairs (i, perm[i]) of one set of rows, which is encoded once.
+
+    `loss(params, obs, act, perm, bins, pos)` equals `make_contrastive_loss(...)(params, obs,
+    act, obs[perm], act[perm], bins, bins[perm], pos, pos[perm])` (value and gradients) at
+    half the encoder work, and returns the rows' embeddings too: (loss, (metrics, phi)).
+    """
+
+    def loss(params, obs, act, perm, bins, pos):
+        phi = encoder.apply(params["encoder"], obs, act)
+        total, metrics = _pair_loss(params, discriminator, phi, phi[perm], bins, bins[perm],
+                                    pos, pos[perm], lambda1, lambda2, dis)
+        return total, (metrics, phi)
 
     return loss

@@ -99,8 +99,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     r = config.retrain
     encoder = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
     discriminator = networks.Discriminator(tuple(r.discriminator_hidden))
-    contrastive_loss = abstraction.make_contrastive_loss(encoder, discriminator, r.lambda1,
-                                                         r.lambda2, r.distance)
+    contrastive_loss = abstraction.make_permuted_contrastive_loss(
+        encoder, discriminator, r.lambda1, r.lambda2, r.distance)
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
 
@@ -135,12 +135,26 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             pool_act = jnp.concatenate([aset.action, batch.action])
             pool_bins = abstraction.bin_index(
                 jnp.concatenate([aset.return_to_go, batch.return_to_go]), rng.r_min, rng.r_max, K)
+
+            # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows: without
+            # the anchors, early retraining batches (all OOD, return ~0) hold no B+ pair. The
+            # rows are encoded once; their first b embeddings, phi(s, a) of the batch under the
+            # encoder before this step, also give r_aux below.
+            rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
+            e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
+            e_act = jnp.concatenate([batch.action, aset.action[rows]])
+            e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
+            e_pos = abstraction.is_positive(e_bins, K, P)
+            perm = jax.random.permutation(k_pair, 2 * b)
+            (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
+                params, e_obs, e_act, perm, e_bins, e_pos)
+
             anchors = aux_reward.sample_anchors(k_anchor, pool_bins, jnp.ones_like(pool_bins, bool),
                                                 K, P, N)
             idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
             phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
                                        pool_act[idx])
-            phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs), batch.action)
+            phi = jax.lax.stop_gradient(e_phi[:b])
             d_plus, d_minus = aux_reward.distance_sums(
                 phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
                 phi_anchor[P * N:], anchors.negative_mask, r.distance)
@@ -149,17 +163,6 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
 
-            # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows: without
-            # the anchors, early retraining batches (all OOD, return ~0) hold no B+ pair.
-            rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
-            e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
-            e_act = jnp.concatenate([batch.action, aset.action[rows]])
-            e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
-            e_pos = abstraction.is_positive(e_bins, K, P)
-            perm = jax.random.permutation(k_pair, 2 * b)
-            (enc_loss, enc_m), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
-                params, e_obs, e_act, e_obs[perm], e_act[perm], e_bins, e_bins[perm], e_pos,
-                e_pos[perm])
             updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
             rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
                                     encoder_opt_state=opt_state)

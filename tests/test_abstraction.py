@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from srlar_jax import abstraction, networks
 
@@ -78,6 +79,29 @@ def test_contrastive_loss_matches_a_python_loop():
             push.append(d)
     ref = np.mean(sq) + 0.3 * np.mean(pull) - 0.7 * np.mean(push)
     np.testing.assert_allclose(total, ref, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("dis", ["euclidean", "cosine"])
+def test_permuted_loss_equals_the_pair_loss_in_value_and_gradient(dis):
+    # Encoding the rows once and permuting the embeddings is the same loss as encoding the
+    # permuted rows again; its embeddings are the encoder's.
+    enc, disc = networks.Encoder(4, (8,)), networks.Discriminator((8,))
+    k = jax.random.split(jax.random.PRNGKey(3), 5)
+    obs, act = jax.random.normal(k[0], (12, 3)), jax.random.normal(k[1], (12, 2))
+    params = {"encoder": enc.init(k[2], obs, act),
+              "discriminator": disc.init(k[3], jnp.zeros((1, 4)), jnp.zeros((1, 4)))}
+    bins = jnp.array([0, 1, 2, 2, 3, 3, 1, 0, 3, 2, 1, 3])
+    pos = bins >= 2
+    perm = jax.random.permutation(k[4], 12)
+    pair = abstraction.make_contrastive_loss(enc, disc, 0.3, 0.7, dis)
+    shared = abstraction.make_permuted_contrastive_loss(enc, disc, 0.3, 0.7, dis)
+    (v1, m1), g1 = jax.value_and_grad(pair, has_aux=True)(
+        params, obs, act, obs[perm], act[perm], bins, bins[perm], pos, pos[perm])
+    (v2, (m2, phi)), g2 = jax.value_and_grad(shared, has_aux=True)(params, obs, act, perm, bins, pos)
+    np.testing.assert_allclose(v2, v1, rtol=1e-6, atol=1e-7)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), m2, m1)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), g2, g1)
+    np.testing.assert_allclose(phi, enc.apply(params["encoder"], obs, act), rtol=1e-6, atol=1e-7)
 
 
 def test_encoder_separates_two_groups_with_different_returns():
