@@ -608,7 +608,8 @@ def main(argv=None) -> int:
         tables.append("### Raw env-step throughput (random actions)\n\n"
                       + env_table(result["env_steps"]))
     if brax_res is not None or ours_res:
-        tables.append(f"### SAC on our training-phase Ant, {args.sac_steps:,} env steps, "
+        what = "SAC and SRL-AR retraining" if args.srlar_seeds else "SAC on our training-phase"
+        tables.append(f"### {what} Ant, {args.sac_steps:,} env steps, "
                       f"{args.sac_num_envs} envs, batch {args.sac_batch} x {args.grad_updates} "
                       "updates\n\n" + sac_table(brax_res, ours_res))
     result["markdown"] = "\n\n".join(tables)

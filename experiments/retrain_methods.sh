@@ -8,6 +8,7 @@
 #   experiments/retrain_methods.sh ENV TIME_LIMIT_S METHOD [METHOD ...] -- [extra CLI flags]
 #
 # e.g. experiments/retrain_methods.sh ant 240 srlar sac -- --num-seeds 2 --total-env-steps 5000000
+# TAG=name appends -name to each run's directory and tarball (variants of one method).
 set -euo pipefail
 env=$1; limit=$2; shift 2
 methods=()
@@ -16,10 +17,11 @@ while [[ $# -gt 0 && $1 != "--" ]]; do methods+=("$1"); shift; done
 out=${OUT:-runs}
 mkdir -p runs "$out"
 for m in "${methods[@]}"; do
-  dir=runs/$env-$m
+  name=$env-$m${TAG:+-$TAG}
+  dir=runs/$name
   python -m srlar_jax.train --env "$env" --phase recover --size full --retrain.method "$m" \
     --time-limit "$limit" --keep-checkpoints 1 --checkpoint-every 1000 --run-dir "$dir" --overwrite "$@" \
     2>&1 | grep -v -E "UserWarning|warnings.warn|Failed to import" | tee "$dir.log" || true
   cp "$dir.log" "$dir/" 2>/dev/null || true
-  tar -czf "$out/$env-$m.tar.gz" --exclude=checkpoints -C runs "$env-$m"
+  tar -czf "$out/$name.tar.gz" --exclude=checkpoints -C runs "$name"
 done
