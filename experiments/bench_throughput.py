@@ -571,31 +571,19 @@ def main(argv=None) -> int:
         release_memory()
         result["memory"]["after_brax_sac"] = memory_snapshot()
         save()
-    if not args.skip_our_sac:
-        for n in args.seeds:
-            log(f"== our SAC trainer, {n} seed(s)")
-            try:
-                r = bench_our_sac(args, n)
-            except Exception as e:
-                r = {"num_seeds": n, "error": f"{type(e).__name__}: {e}",
-                     "traceback": traceback.format_exc()}
-                log(f"  FAILED: {r['traceback']}")
-            ours_res.append(r)
-            release_memory()
-            result["memory"][f"after_our_sac_{n}_seeds"] = memory_snapshot()
-            result["our_sac"] = ours_res
-            save()
-    for n in args.srlar_seeds:
-        log(f"== our SRL-AR retraining, {n} seed(s)")
+    runs = ([("sac", n) for n in args.seeds] if not args.skip_our_sac else []) + [
+        ("srlar", n) for n in args.srlar_seeds]
+    for method, n in runs:
+        log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, {n} seed(s)")
         try:
-            r = bench_our_sac(args, n, "srlar")
+            r = bench_our_sac(args, n, method)
         except Exception as e:
-            r = {"num_seeds": n, "method": "srlar", "error": f"{type(e).__name__}: {e}",
+            r = {"num_seeds": n, "method": method, "error": f"{type(e).__name__}: {e}",
                  "traceback": traceback.format_exc()}
             log(f"  FAILED: {r['traceback']}")
         ours_res.append(r)
         release_memory()
-        result["memory"][f"after_our_srlar_{n}_seeds"] = memory_snapshot()
+        result["memory"][f"after_our_{method}_{n}_seeds"] = memory_snapshot()
         result["our_sac"] = ours_res
         save()
 
