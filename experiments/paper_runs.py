@@ -1,0 +1,138 @@
+"""The paper's runs as a queue that each device call advances, picking up where the last stopped.
+
+    # a device call (10 minutes): as much of the queue as fits in --budget seconds
+    python3 experiments/paper_runs.py --tasks ant --methods srlar sero sac aux_only kl_only \
+        --budget 540 -- --num-seeds 5 --total-env-steps 5000000 --num-evals 10
+    # the next call: the same command (on a machine still warm; runs/ must still be there)
+
+Jobs, in order, per task: the SeRO training phase (`--phase train --retrain.method sero`: its
+dropout pi_pre, needed by method sero; left out when sero is not asked for), then one
+retraining run per method. Retraining starts from the shipped pi_pre of the task (from the
+SeRO run's `pretrained/` for sero), or with `--pi-pre train` from a training-phase run this
+script makes first (`train-<task>`; all seeds in one program; the CLI keeps its best seed).
+
+For each job, in `--root`/`<job>`: a `summary.json` without `stopped_by_time_limit` means done
+(skipped); a `config.json` means started: continued with `--resume`; otherwise it starts. Each
+gets `--time-limit` = what is left of `--budget`, and no job starts with less than
+--min-seconds left. The flags after `--` go to every job (they must stay the same from call to
+call: `--resume` refuses a changed config). After each job its directory, checkpoints left
+out, is packed into `$OUT/<job>.tar.gz` (when OUT is set), and `--root`/status.json records
+every job's state; the script prints that table and exits 0 when the whole queue is done,
+3 when jobs remain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tarfile
+import time
+
+METHODS = ("srlar", "sero", "sac", "aux_only", "kl_only")
+
+
+def jobs(tasks, methods, pi_pre: str) -> list[dict]:
+    out = []
+    for task in tasks:
+        if pi_pre == "train":
+            out.append({"name": f"train-{task}", "args": ["--env", task, "--phase", "train"]})
+        if "sero" in methods:
+            out.append({"name": f"train-{task}-sero",
+                        "args": ["--env", task, "--phase", "train", "--retrain.method", "sero"]})
+        for m in methods:
+            pre = (f"train-{task}-sero" if m == "sero" else
+                   f"train-{task}" if pi_pre == "train" else None)
+            out.append({"name": f"retrain-{task}-{m}", "pre": pre,
+                        "args": ["--env", task, "--phase", "recover", "--retrain.method", m]})
+    return out
+
+
+def state(run: pathlib.Path) -> str:
+    summary = run / "summary.json"
+    if summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit"):
+        return "done"
+    return "started" if (run / "config.json").exists() else "new"
+
+
+def pack(run: pathlib.Path, out: pathlib.Path) -> None:
+    tmp = out / f".{run.name}.tar.gz.part"
+    with tarfile.open(tmp, "w:gz") as tar:
+        tar.add(run, arcname=run.name, filter=lambda t: None if "/checkpoints" in t.name else t)
+    tmp.replace(out / f"{run.name}.tar.gz")  # never a half-written tarball under its name
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=["ant"],
+                   choices=("ant", "halfcheetah", "walker2d", "hopper"))
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--pi-pre", choices=("shipped", "train"), default="shipped",
+                   help="pi_pre of the non-SeRO methods: the shipped policy, or a training run")
+    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--budget", type=float, default=540, help="seconds this call may use")
+    p.add_argument("--min-seconds", type=float, default=120,
+                   help="do not start or continue a job with less time than this left")
+    p.add_argument("--root", type=pathlib.Path, default=pathlib.Path("runs/paper"))
+    p.add_argument("--checkpoint-every", type=int, default=1000,
+                   help="chunks between checkpoints (the run is also saved at the time limit)")
+    a = p.parse_args(argv)
+    t0 = time.time()
+    a.root.mkdir(parents=True, exist_ok=True)
+    out = pathlib.Path(os.environ["OUT"]) if os.environ.get("OUT") else None
+    queue = jobs(a.tasks, a.methods, a.pi_pre)
+    status, failed = {}, False
+    for job in queue:
+        run = a.root / job["name"]
+        st = state(run)
+        left = a.budget - (time.time() - t0)
+        if st == "done":
+            status[job["name"]] = "done"
+            continue
+        pre = job.get("pre")
+        if pre is not None and state(a.root / pre) != "done":
+            status[job["name"]] = f"waiting for {pre}"
+            continue
+        if left < a.min_seconds:
+            status[job["name"]] = f"{st}: not continued ({left:.0f}s left)"
+            continue
+        cmd = [sys.executable, "-m", "srlar_jax.train", *job["args"], "--size", a.size,
+               "--time-limit", f"{max(left, 1):.0f}", "--checkpoint-every", str(a.checkpoint_every),
+               "--keep-checkpoints", "1", *extra]
+        if pre is not None:
+            cmd += ["--retrain.pretrained", str(a.root / pre / "pretrained")]
+        cmd += ["--resume", str(run)] if st == "started" else ["--run-dir", str(run)]
+        print(f"== {job['name']} ({'continued' if st == 'started' else 'started'}; "
+              f"{left:.0f}s left): {' '.join(cmd[1:])}", flush=True)
+        with open(a.root / f"{job['name']}.log", "a") as log:
+            rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+        st = state(run)
+        status[job["name"]] = st if rc == 0 else f"{st}: exit {rc} (see {job['name']}.log)"
+        if run.exists():
+            (run / "paper_runs.log").write_text((a.root / f"{job['name']}.log").read_text())
+            if out is not None:
+                out.mkdir(parents=True, exist_ok=True)
+                pack(run, out)
+        if rc != 0:  # a failing job stops the queue: later calls would repeat the failure
+            failed = True
+            break
+    for job in queue:
+        status.setdefault(job["name"], "not reached")
+    (a.root / "status.json").write_text(json.dumps(status, indent=2))
+    print("\n| job | state |\n|---|---|")
+    for k, v in status.items():
+        print(f"| {k} | {v} |")
+    print(f"\n{time.time() - t0:.0f}s of a {a.budget:.0f}s budget", flush=True)
+    if failed:
+        return 1
+    return 0 if all(v == "done" for v in status.values()) else 3
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,77 @@
+"""Experiment scripts end to end on the CPU at tiny sizes: the profiling scripts write what
+they claim (structure only: CPU timings mean nothing, and benchmarks are not timed tests), and
+the paper-runs queue picks up where the last call stopped."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _run(script, *args, timeout=900, env=None):
+    return subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args],
+                          capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
+
+
+def test_profile_step_times_every_stage_of_each_variant(tmp_path):
+    out = tmp_path / "profile.json"
+    p = _run("profile_step.py", "--env", "hopper", "--size", "demo", "--variants", "kl_only",
+             "srlar", "--iterations", "4", "--repeats", "1", "--loop", "2", "--out", str(out))
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert set(res["variants"]) == {"kl_only", "srlar"}
+    for v in res["variants"].values():
+        assert all(v["ms"][s] > 0 for s in ("collect", "store", "sample", "update"))
+        assert abs(sum(v["share_of_stage_sum"].values()) - 1) < 1e-3
+    e = res["encoder_and_aux"]
+    srlar, kl = res["variants"]["srlar"]["ms"], res["variants"]["kl_only"]["ms"]
+    assert abs(e["update_ms"] - (srlar["update"] - kl["update"])) < 1e-2
+    assert "| srlar |" in res["table"]
+
+
+def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
+    out = tmp_path / "enc.json"
+    p = _run("bench_encoder_step.py", "--batch", "64", "--repeats", "2", "--out", str(out))
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
+
+
+def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
+    import os
+    import tarfile
+
+    root, out = tmp_path / "runs", tmp_path / "out"
+    env = {**os.environ, "OUT": str(out)}
+    base = ["--tasks", "hopper", "--methods", "sac", "kl_only", "--size", "demo", "--root",
+            str(root)]
+    # A 1 s budget: the first job runs one chunk and stops at its time limit; the second is
+    # not started. Exit 3: jobs remain.
+    p = _run("paper_runs.py", *base, "--budget", "1", "--min-seconds", "0", env=env)
+    assert p.returncode == 3, p.stdout + p.stderr
+    status = json.loads((root / "status.json").read_text())
+    assert status["retrain-hopper-sac"] == "started"
+    assert status["retrain-hopper-kl_only"].startswith("new: not continued")
+    first = json.loads((root / "retrain-hopper-sac" / "summary.json").read_text())
+    assert first["stopped_by_time_limit"] and first["chunks_completed"] < 3
+    # The next call resumes the first job and runs the second: the queue is done.
+    p = _run("paper_runs.py", *base, "--budget", "900", env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert json.loads((root / "status.json").read_text()) == {
+        "retrain-hopper-sac": "done", "retrain-hopper-kl_only": "done"}
+    done = json.loads((root / "retrain-hopper-sac" / "summary.json").read_text())
+    assert not done["stopped_by_time_limit"]
+    assert done["chunks_completed"] > first["chunks_completed"]
+    assert "== retrain-hopper-sac (continued" in p.stdout
+    assert "== retrain-hopper-kl_only (started" in p.stdout
+    with tarfile.open(out / "retrain-hopper-sac.tar.gz") as tar:
+        names = tar.getnames()
+    assert "retrain-hopper-sac/metrics.csv" in names
+    assert not any("checkpoints" in n for n in names)
+    # A third call finds nothing to do.
+    p = _run("paper_runs.py", *base, "--budget", "900", env=env)
+    assert p.returncode == 0 and "==" not in p.stdout
