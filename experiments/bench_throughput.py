@@ -367,7 +367,6 @@ def our_config(args, num_seeds: int, method: str = "sac"):
     return config_lib.preset(
         "ant", "full", phase=phase, num_envs=args.sac_num_envs, num_seeds=num_seeds,
         retrain=dataclasses.replace(base.retrain, method=method),
-        prefill_action_repeat=base.prefill_action_repeat,
         batch_size=args.sac_batch, grad_updates_per_iteration=args.grad_updates,
         total_env_steps=args.sac_steps, min_replay_size=args.min_replay_size,
         buffer_size=args.max_replay_size, num_evals=max(args.num_evals - 1, 1),

@@ -32,6 +32,8 @@ import sys
 import tarfile
 import time
 
+from srlar_jax import cli
+
 METHODS = ("srlar", "sero", "sac", "aux_only", "kl_only")
 
 
@@ -52,8 +54,7 @@ def jobs(tasks, methods, pi_pre: str) -> list[dict]:
 
 
 def state(run: pathlib.Path) -> str:
-    summary = run / "summary.json"
-    if summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit"):
+    if cli.run_is_complete(run):
         return "done"
     return "started" if (run / "config.json").exists() else "new"
 

@@ -145,11 +145,16 @@ def _reshard_seeds(buffer, capacity: int, old: int, new: int):
     return jax.tree.map(lambda *xs: np.stack(xs), *per_seed)
 
 
+def run_is_complete(run_dir: pathlib.Path) -> bool:
+    """Whether the run in `run_dir` finished: a summary.json not stopped by the time limit."""
+    summary = pathlib.Path(run_dir) / "summary.json"
+    return summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit")
+
+
 def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
     if not (run_dir / "config.json").exists():
         raise UsageError(f"--resume {run_dir}: no run there (no config.json)")
-    summary = run_dir / "summary.json"
-    if summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit"):
+    if run_is_complete(run_dir):
         raise UsageError(f"--resume {run_dir}: the run is complete (summary.json exists)")
     saved = json.loads((run_dir / "config.json").read_text())["config"]
     # A run may resume on another number of devices (the buffer is re-laid out).

@@ -154,7 +154,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
             phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
                                        pool_act[idx])
-            phi = jax.lax.stop_gradient(e_phi[:b])
+            phi = e_phi[:b]  # an aux output of value_and_grad: no gradient flows back
             d_plus, d_minus = aux_reward.distance_sums(
                 phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
                 phi_anchor[P * N:], anchors.negative_mask, r.distance)
