@@ -66,6 +66,9 @@ class Args:
     """Multi-host: the number of processes (hosts) of the job."""
     process_id: Optional[int] = None
     """Multi-host: this process's index; process 0 writes the run directory."""
+    compile_cache: str = "~/.cache/srlar_jax/xla"
+    """JAX's persistent compilation cache: a rerun of the same config on the same machine loads
+    its compiled programs from here instead of compiling them again. "none" turns it off."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
@@ -259,6 +262,22 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     return args, f"{size} ({reason})"
 
 
+def enable_compile_cache(path: str) -> None:
+    """Point JAX's persistent compilation cache at `path` ("none": leave it off). Programs
+    that took at least a second to compile are stored; a later process with the same program,
+    JAX version and device loads them instead of compiling."""
+    if path.lower() == "none":
+        return
+    cache = pathlib.Path(path).expanduser()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--compile-cache {path}: cannot create it ({e}); pass another "
+                         "directory or 'none'") from None
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     try:
         return _main(argv)
@@ -273,6 +292,7 @@ def _main(argv=None) -> int:
     parallel.initialize(pre.coordinator, pre.num_processes, pre.process_id)
     args, size_note = parse(argv, pre)
     cfg = args.config
+    enable_compile_cache(args.compile_cache)
     from srlar_jax import train as train_lib  # after parsing: --help stays fast
 
     # Everything that can refuse the run does so before the run directory is touched.
@@ -477,7 +497,7 @@ def _main(argv=None) -> int:
         "command": command, "size": size_note, "device_kind": devices[0].device_kind,
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),
-        "init_seconds": t_init, "compile_seconds": t_compile,
+        "init_seconds": t_init, "compile_seconds": t_compile, "compile_cache": args.compile_cache,
         "train_seconds": time.time() - t_train, "total_seconds": time.time() - t0,
         "steady_env_steps_per_second": cfg.env_steps_per_chunk * cfg.num_seeds / float(np.mean(steady)),
         "final": {k: [float(x) for x in np.atleast_1d(v)] for k, v in last.items()},

@@ -118,6 +118,9 @@ def test_cli_rejects_bad_input(tmp_path):
     r = _cli("--env", "hopper", "--size", "demo", "--run-dir", str(tmp_path / "full"))
     assert r.returncode == 2 and "--overwrite" in r.stderr
     assert (tmp_path / "full" / "keep.txt").read_text() == "results"
+    r = _cli("--env", "hopper", "--size", "demo", "--compile-cache",
+             str(tmp_path / "full" / "keep.txt" / "xla"), "--run-dir", str(tmp_path / "y"))
+    assert r.returncode == 2 and "--compile-cache" in r.stderr and not (tmp_path / "y").exists()
 
 
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
@@ -125,8 +128,10 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
              "--total-env-steps", "400",
              "--min-replay-size", "64", "--num-evals", "2", "--episode-length", "30",
-             "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run))
+             "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run),
+             "--compile-cache", str(tmp_path / "xla"))
     assert r.returncode == 0, r.stdout + r.stderr
+    assert any((tmp_path / "xla").iterdir())  # the compiled programs, for the next run
     assert "size demo (chosen with --size)" in r.stdout
     assert "[chunk 2/2]" in r.stdout and "steps/s" in r.stdout
     cfg = json.loads((run / "config.json").read_text())
