@@ -14,6 +14,7 @@ and ends as the unbroken run would (same parameters and metrics).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import dataclasses
 import datetime
@@ -262,6 +263,12 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     return args, f"{size} ({reason})"
 
 
+def _compile_timed(fn, *abstract_args):
+    t = time.time()
+    compiled = fn.lower(*abstract_args).compile()
+    return compiled, time.time() - t
+
+
 def enable_compile_cache(path: str) -> None:
     """Point JAX's persistent compilation cache at `path` ("none": leave it off). Programs
     that took at least a second to compile are stored; a later process with the same program,
@@ -351,9 +358,14 @@ def _main(argv=None) -> int:
     ckpt_dir = run_dir / "checkpoints"
     done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()
+    abstract = jax.eval_shape(init, keys)
+    # The chunk program compiles in a thread (XLA releases the GIL) while init and the prefill
+    # run: the first training step comes after the longer of the two, not their sum.
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    compiling = pool.submit(_compile_timed, chunk, abstract)
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
-        rs = checkpoint.restore_pytree(done[-1], jax.eval_shape(init, keys))
+        rs = checkpoint.restore_pytree(done[-1], abstract)
         old_shards = _saved_data_shards(run_dir)
         if old_shards != cfg.data_shards:
             rs = rs.replace(buffer=_reshard_seeds(rs.buffer, cfg.buffer_size, old_shards,
@@ -371,11 +383,11 @@ def _main(argv=None) -> int:
         rs = jax.block_until_ready(init(keys))
         start_chunk = 0
     t_init = time.time() - t0
-    t1 = time.time()
-    chunk = chunk.lower(rs).compile()
-    t_compile = time.time() - t1
-    print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s; first training step at "
-          f"{time.time() - t0:.1f}s", flush=True)
+    chunk, t_compile = compiling.result()
+    pool.shutdown()
+    t_first = time.time() - t0
+    print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s (beside init); first "
+          f"training step at {t_first:.1f}s", flush=True)
 
     csv_path = run_dir / "metrics.csv"
     writer = None
@@ -497,7 +509,8 @@ def _main(argv=None) -> int:
         "command": command, "size": size_note, "device_kind": devices[0].device_kind,
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),
-        "init_seconds": t_init, "compile_seconds": t_compile, "compile_cache": args.compile_cache,
+        "init_seconds": t_init, "compile_seconds": t_compile,
+        "first_training_step_seconds": t_first, "compile_cache": args.compile_cache,
         "train_seconds": time.time() - t_train, "total_seconds": time.time() - t0,
         "steady_env_steps_per_second": cfg.env_steps_per_chunk * cfg.num_seeds / float(np.mean(steady)),
         "final": {k: [float(x) for x in np.atleast_1d(v)] for k, v in last.items()},
