@@ -14,7 +14,6 @@ and ends as the unbroken run would (same parameters and metrics).
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import csv
 import dataclasses
 import datetime
@@ -26,6 +25,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from typing import Annotated, Literal, Optional
 
@@ -263,10 +263,27 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     return args, f"{size} ({reason})"
 
 
-def _compile_timed(fn, *abstract_args):
-    t = time.time()
-    compiled = fn.lower(*abstract_args).compile()
-    return compiled, time.time() - t
+class _BackgroundCompile:
+    """`fn.lower(*abstract_args).compile()` in a daemon thread (XLA compiles without the GIL);
+    `result()` returns (compiled, seconds) or raises what the compile raised. A daemon thread,
+    so a run refused meanwhile (a bad checkpoint) exits at once instead of after the compile."""
+
+    def __init__(self, fn, *abstract_args):
+        self._out = None
+        def work():
+            t = time.time()
+            try:
+                self._out = (fn.lower(*abstract_args).compile(), time.time() - t)
+            except BaseException as e:  # re-raised in the main thread by result()
+                self._out = e
+        self._thread = threading.Thread(target=work, name="compile-chunk", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if isinstance(self._out, BaseException):
+            raise self._out
+        return self._out
 
 
 def enable_compile_cache(path: str) -> None:
@@ -361,8 +378,7 @@ def _main(argv=None) -> int:
     abstract = jax.eval_shape(init, keys)
     # The chunk program compiles in a thread (XLA releases the GIL) while init and the prefill
     # run: the first training step comes after the longer of the two, not their sum.
-    pool = concurrent.futures.ThreadPoolExecutor(1)
-    compiling = pool.submit(_compile_timed, chunk, abstract)
+    compiling = _BackgroundCompile(chunk, abstract)
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], abstract)
@@ -384,7 +400,6 @@ def _main(argv=None) -> int:
         start_chunk = 0
     t_init = time.time() - t0
     chunk, t_compile = compiling.result()
-    pool.shutdown()
     t_first = time.time() - t0
     print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s (beside init); first "
           f"training step at {t_first:.1f}s", flush=True)
