@@ -58,7 +58,7 @@ def make_probe(env, sac, nets, num_envs: int, num_steps: int, hold: int):
             out = dict(reward=jnp.where(counted, nxt.reward, 0.0),
                        in_dist=jnp.where(counted, 1.0 - nxt.metrics["ood"], 0.0),
                        ctrl=jnp.where(counted & (nxt.metrics["ood"] < 0.5),
-                                      0.5 * jnp.sum(action**2, -1), 0.0))
+                                      env.ctrl_cost * jnp.sum(action**2, -1), 0.0))
             terminated = terminated | (alive & (nxt.info["termination"] > 0.5))
             alive = alive & (nxt.done < 0.5)
             return (nxt, alive, terminated), out
