@@ -80,6 +80,14 @@ class RetrainConfig:
     (experiments/probe_pi_pre_ood.py); holding pi there kept its entropy at about -137 (target
     -8), so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
     experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading."""
+    kl_start_update: int = 0
+    """Gradient update of retraining from which the KL of Eq. 3 is on (before it, the actor
+    loss is SAC's alone; the KL is still logged). 0: from the start, the paper's method. Not
+    in the paper: in run 6 (experiments/results/2026-12-13-retrain/) every variant with the KL
+    stayed flipped while SAC and aux_only learnt to turn the Ant over, by moving far from
+    pi_pre; a later KL lets the turn-over be learnt first. One update per
+    `grad_updates_per_iteration` per iteration: at 256 envs and 32 updates an iteration, 10,000
+    updates are about 80,000 env steps after the prefill."""
     reset_temperature: bool = False
     """Start retraining at alpha = sac.init_alpha instead of pi_pre's learnt temperature (the
     paper does not say; SeRO always resets it). The shipped Ant pi_pre's alpha is about 0.05
@@ -299,10 +307,14 @@ def validate(c: Config) -> None:
     _require_widths(s, ("policy_hidden", "critic_hidden"), "sac.")
     _require(s.kl_beta == 0.0, "sac.kl_beta",
              "is set by the trainer from retrain.kl_beta and the method; leave it at 0")
+    _require(s.kl_start_update == 0, "sac.kl_start_update",
+             "is set by the trainer from retrain.kl_start_update; leave it at 0")
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
     _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"),
                   "retrain.")
+    _require(_is_int(r.kl_start_update) and r.kl_start_update >= 0, "retrain.kl_start_update",
+             f"must be an integer >= 0, got {r.kl_start_update!r}")
     _require(_is_int(r.num_positive_bins) and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)

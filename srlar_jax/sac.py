@@ -60,6 +60,10 @@ class SACConfig:
     being the frozen reference policy in the state; 0 switches the term off."""
     kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
     """Which batch states the KL term averages over: those with `ood == 0`, or all."""
+    kl_start_update: int = 0
+    """The KL term enters the actor loss from this gradient update on (`num_updates >=
+    kl_start_update`); before, its weight is 0 (the KL is still computed and logged). 0: from
+    the first update. Set by the trainer from retrain.kl_start_update."""
     actor_dropout: float = 0.0
     """Dropout after each hidden layer of the actor, active when acting and updating (SeRO's
     actor; the trainer sets it from retrain.sero for method sero, 0 otherwise)."""
@@ -144,10 +148,11 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
         return 0.5 * jnp.mean(jnp.sum(err**2, axis=-1)), {"q_mean": jnp.mean(q)}
 
     def actor_loss(policy_params, q_params, alpha, obs, key, reference=None,
-                   consolidation=None):
+                   consolidation=None, kl_scale=1.0):
         """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
-        beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std, weight):
-        pi_pre's distribution per state and the state's weight in the KL's mean; plus SeRO's
+        kl_scale * beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std,
+        weight): pi_pre's distribution per state and the state's weight in the KL's mean
+        (`kl_scale` switches the term off by update count; the KL is logged either way); plus SeRO's
         E[(1 - u(s)) * -c_consol * log pi(a_orig|s)] when `consolidation` = (pre-tanh a_orig,
         1 - u(s))."""
         key, k_drop = split(key)
@@ -160,7 +165,7 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
             ref_mean, ref_log_std, weight = reference
             kl_s = networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std))
             kl = jnp.sum(weight * kl_s) / jnp.maximum(jnp.sum(weight), 1.0)
-            loss, aux = loss + config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
+            loss, aux = loss + kl_scale * config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
         if consolidation is not None:
             u_orig, certainty = consolidation
             nll = -networks.tanh_gaussian_log_prob(u_orig, mean, log_std)
@@ -234,8 +239,9 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
             o_mean, o_log_std = losses.dist(state.reference_policy_params, ref_obs, k_orig_drop)
             u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
             consolidation = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
+        kl_scale = (state.num_updates >= config.kl_start_update).astype(jnp.float32)
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
-            state.policy_params, q_params, alpha, obs, k_pi, reference, consolidation)
+            state.policy_params, q_params, alpha, obs, k_pi, reference, consolidation, kl_scale)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, pi_updates)
 

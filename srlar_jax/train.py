@@ -130,7 +130,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         initial_networks.pop("log_alpha", None)
     kl_beta = r.kl_beta if recover and r.uses_kl else 0.0
     sac = make_sac(obs_size, env.action_size, dataclasses.replace(
-        config.sac, kl_beta=kl_beta, kl_where=r.kl_where,
+        config.sac, kl_beta=kl_beta, kl_where=r.kl_where, kl_start_update=r.kl_start_update,
         actor_dropout=r.sero.dropout if use_sero else 0.0,
         consolidation_coef=r.sero.consol_coef if recover and use_sero else 0.0))
     sero = sero_lib.make_sero(r.sero, sac) if use_sero else None

@@ -81,6 +81,16 @@ def test_pi_pre_stays_frozen_while_the_policy_moves(runs):
     assert max(moved) > 0
 
 
+def test_retrain_kl_settings_reach_the_sac_update():
+    # The trainer sets sac's KL fields from retrain (the user leaves sac's at their defaults).
+    for method, beta in (("kl_only", 0.3), ("sac", 0.0)):
+        cfg = _tiny(method)
+        cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(
+            cfg.retrain, kl_beta=0.3, kl_start_update=7, kl_where="everywhere"))
+        sac = train.make_trainer(cfg, _pi_pre(cfg)).sac.config
+        assert (sac.kl_beta, sac.kl_start_update, sac.kl_where) == (beta, 7, "everywhere")
+
+
 def test_recover_phase_needs_pi_pre():
     with pytest.raises(ValueError, match="initial_networks"):
         train.make_trainer(_tiny("sac"))
@@ -89,7 +99,8 @@ def test_recover_phase_needs_pi_pre():
 @pytest.mark.parametrize("field,value", [("method", "dqn"), ("num_positive_bins", 10),
                                          ("num_bins", 0), ("kl_beta", -1.0),
                                          ("max_aux_reward", 0.0), ("encoder_hidden", (0,)),
-                                         ("discriminator_hidden", ()), ("kl_where", "ood")])
+                                         ("discriminator_hidden", ()), ("kl_where", "ood"),
+                                         ("kl_start_update", -1), ("kl_start_update", 1.5)])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(

@@ -162,6 +162,37 @@ def test_kl_term_pulls_the_policy_to_the_reference():
     assert float(sac.update(same, batch, jax.random.PRNGKey(5))[1]["kl_to_pretrained"]) == 0.0
 
 
+def test_kl_term_starts_at_kl_start_update():
+    # Before update kl_start_update the step is exactly SAC's without the KL; from it on, the
+    # step with the KL. The KL is logged both times.
+    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
+    batch = Transition(obs, jax.random.uniform(jax.random.PRNGKey(6), (32, 1), minval=-1),
+                       jnp.ones(32), obs, jnp.zeros(32), jnp.zeros(32), jnp.zeros(32),
+                       jnp.zeros(32), jnp.zeros(32))
+    plain, with_kl, delayed = (make_sac(2, 1, SACConfig(**base, **kw)) for kw in (
+        {}, {"kl_beta": 1.0}, {"kl_beta": 1.0, "kl_start_update": 3}))
+    state = plain.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=plain.init(jax.random.PRNGKey(1)).policy_params)
+    key = jax.random.PRNGKey(3)
+    close = lambda a, b: jax.tree.map(  # noqa: E731
+        lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), a, b)
+    step = jax.jit(delayed.update)
+    for n, reference in ((0, plain), (2, plain), (3, with_kl), (7, with_kl)):
+        s_n = state.replace(num_updates=jnp.asarray(n, jnp.int32))
+        got, m = step(s_n, batch, key)
+        want, m_want = reference.update(s_n, batch, key)
+        close(got.policy_params, want.policy_params)
+        _, m_kl = with_kl.update(s_n, batch, key)
+        np.testing.assert_allclose(m["kl_to_pretrained"], m_kl["kl_to_pretrained"], rtol=1e-6)
+        assert float(m["kl_to_pretrained"]) > 0
+    # The switch moved the policy: the two references differ at this state.
+    a = plain.update(state, batch, key)[0].policy_params
+    b = with_kl.update(state, batch, key)[0].policy_params
+    assert max(float(jnp.max(jnp.abs(x - y))) for x, y in
+               zip(jax.tree.leaves(a), jax.tree.leaves(b))) > 1e-5
+
+
 def test_kl_term_averages_over_in_distribution_states_only_by_default():
     # The logged KL is the mean over rows with ood == 0 (a plain NumPy reference), all rows
     # with kl_where="everywhere", and 0 when every row is OOD.
