@@ -13,12 +13,17 @@ then on it acts with one of
 - `zero`: zero actions (no control cost; the Ant lies still on whatever it landed on),
 - `pi_pre`: the shipped pretrained policy, deterministic (its mean action).
 The pre-return actions are the same for the three (same key, same MJX steps), so the three
-differ only after the return. For each, over the envs that returned: the OOD-zeroed reward
+differ only after the return.
+
+With `--before RUN_DIR` the actions before the first return come from that retraining run's
+final policy instead (sampled, as it acted in training), and `random` after the return becomes
+`same`: that policy carries on. `pi_pre` after it is then the combination a KL to pi_pre in
+distribution aims at: the retrained policy's turn-over, then pi_pre's walk. For each, over the envs that returned: the OOD-zeroed reward
 summed from the return to the end of the episode (re-flip or 1000 steps), the steps spent in
 distribution, and the fraction that left the distribution again (a termination; the rest ran
 to the time limit).
 
-    python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--out F.json]
+    python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--out F.json]
 """
 
 import argparse
@@ -28,12 +33,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srlar_jax import checkpoint, envs, sac as sac_lib
+from srlar_jax import checkpoint, envs, evaluate, sac as sac_lib
 
 BEHAVIOURS = ("random", "zero", "pi_pre")
 
 
-def make_probe(env, sac, nets, num_envs: int, num_steps: int, hold: int):
+def make_probe(env, sac, nets, num_envs: int, num_steps: int, hold: int, before=None):
+    """One jitted probe per behaviour. `before`: an `evaluate.LoadedPolicy` acting (sampled)
+    until the first return instead of the held random actions; "random" after the return is
+    then that policy carrying on."""
     def run(key, behaviour: str):
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
@@ -44,6 +52,9 @@ def make_probe(env, sac, nets, num_envs: int, num_steps: int, hold: int):
         def step(carry, t):
             state, alive, terminated = carry
             a_random = random_actions[t // hold]
+            if before is not None:
+                a_random = before.sac.policy(before.policy_params, before.normalizer, state.obs,
+                                             jax.random.fold_in(k_act, t))
             if behaviour == "random":
                 a_post = a_random
             elif behaviour == "zero":
@@ -79,17 +90,20 @@ def main():
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--hold", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--before", default=None, metavar="RUN_DIR",
+                   help="act with this retraining run's final policy until the first return")
     p.add_argument("--out", default=None, help="write the table as JSON here")
     a = p.parse_args()
+    before = evaluate.load_run_policy(a.before) if a.before else None
     cfg = sac_lib.SACConfig()
     env = envs.make("ant", "recover")
     nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
-    probes = make_probe(env, sac, nets, a.envs, a.steps, a.hold)
+    probes = make_probe(env, sac, nets, a.envs, a.steps, a.hold, before)
     key = jax.random.PRNGKey(a.seed)
     rows = []
-    print(f"ant recover, {a.envs} envs x {a.steps} steps, random actions held {a.hold} steps "
-          "until the first return; then:")
+    how = (f"{before.source}, sampled," if before else f"random actions held {a.hold} steps")
+    print(f"ant recover, {a.envs} envs x {a.steps} steps, {how} until the first return; then:")
     print("| after the return | returned | OOD-zeroed return after it: mean | median | min | max "
           "| share > 0 | in-distribution steps (mean) | left the distribution again | control cost (mean) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -97,6 +111,7 @@ def main():
         r = jax.device_get(probe(key))
         m = r["returned"]
         n = int(m.sum())
+        b = "same" if (before and b == "random") else b
         row = dict(behaviour=b, envs=a.envs, returned=n)
         if n:
             ret = r["reward"][m]
