@@ -45,7 +45,8 @@ SATURATED = 0.95  # |tanh(mean)| above this: the mean action is at the end of it
 
 
 def collect_states(env, num_envs: int, num_steps: int, hold: int, key):
-    """(obs, ood) of every step of `num_envs` recovery episodes under held random actions."""
+    """(obs, ood of obs, ood of the next state) of every step of `num_envs` recovery episodes
+    under held random actions."""
     k_reset, k_act = jax.random.split(key)
     blocks = -(-num_steps // hold)
     actions = jax.random.uniform(k_act, (blocks, num_envs, env.action_size), minval=-1.0,
@@ -57,10 +58,10 @@ def collect_states(env, num_envs: int, num_steps: int, hold: int, key):
 
         def step(state, t):
             nxt = jax.vmap(env.step)(state, actions[t // hold])
-            return nxt, (state.obs, state.metrics["ood"])
+            return nxt, (state.obs, state.metrics["ood"], nxt.metrics["ood"])
 
-        _, (obs, ood) = jax.lax.scan(step, state, jnp.arange(num_steps))
-        return obs.reshape(-1, obs.shape[-1]), ood.reshape(-1)
+        _, (obs, ood, next_ood) = jax.lax.scan(step, state, jnp.arange(num_steps))
+        return obs.reshape(-1, obs.shape[-1]), ood.reshape(-1), next_ood.reshape(-1)
 
     return jax.device_get(run())
 
@@ -141,11 +142,13 @@ def main():
     a = p.parse_args()
 
     env = envs.make("ant", "recover")
-    obs, ood = collect_states(env, a.envs, a.steps, a.hold, jax.random.PRNGKey(a.seed))
+    obs, ood, next_ood = collect_states(env, a.envs, a.steps, a.hold, jax.random.PRNGKey(a.seed))
     rng = np.random.default_rng(a.seed)
     idx_in, idx_ood = np.flatnonzero(ood < 0.5), np.flatnonzero(ood > 0.5)
+    idx_turn = np.flatnonzero((ood > 0.5) & (next_ood < 0.5))
     print(f"ant recover, {a.envs} envs x {a.steps} steps of random actions held {a.hold} "
-          f"steps: {len(idx_in)} in-distribution states, {len(idx_ood)} OOD")
+          f"steps: {len(idx_in)} in-distribution states, {len(idx_ood)} OOD, of which "
+          f"{len(idx_turn)} are the last step of a turn-over (the next state is back)")
     if len(idx_in) == 0:
         raise SystemExit("no in-distribution state was reached: raise --envs or --steps")
     anchors = checkpoint.load_anchor_set(checkpoint.shipped_dir("ant"), env.observation_size,
@@ -159,6 +162,10 @@ def main():
         "after_a_return": obs[rng.choice(idx_in, half)],
         "normal_env": np.asarray(anchors.obs)[rng.choice(len(anchors.obs), half)],
     }
+    if len(idx_turn):
+        # OOD states whose next state is in distribution: the buffer's `ood` flag is the next
+        # state's, so the trainer's KL weight (1 - ood) counts these too.
+        groups["turn_over_step"] = obs[rng.choice(idx_turn, half)]
     batch_ood = jnp.concatenate([jnp.zeros(half), jnp.ones(a.batch - half)])
 
     pre = None
@@ -192,7 +199,8 @@ def main():
     if a.out:
         checkpoint.write_json(a.out, dict(args={k: str(v) for k, v in vars(a).items()},
                                           in_distribution_states=int(len(idx_in)),
-                                          ood_states=int(len(idx_ood)), rows=rows))
+                                          ood_states=int(len(idx_ood)),
+                                          turn_over_steps=int(len(idx_turn)), rows=rows))
 
 
 if __name__ == "__main__":

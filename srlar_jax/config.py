@@ -79,7 +79,11 @@ class RetrainConfig:
     (|mean| ~10 against ~1.2 in the normal env) and log-stds ~-6 against -2
     (experiments/probe_pi_pre_ood.py); holding pi there kept its entropy at about -137 (target
     -8), so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
-    experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading."""
+    experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading. A state
+    counts as in distribution by its own OOD flag (`Transition.obs_ood`); up to session 6 the
+    next state's flag was used, which put the last OOD step of every turn-over into the KL
+    (per-state KL 1e3-3e4 nats there against 60-1600 in distribution,
+    experiments/probe_kl_balance.py)."""
     kl_start_update: int = 0
     """Gradient update of retraining from which the KL of Eq. 3 is on (before it, the actor
     loss is SAC's alone; the KL is still logged). 0: from the start, the paper's method. Not

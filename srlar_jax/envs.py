@@ -387,7 +387,8 @@ def transition(state: State, action: jax.Array, next_state: State) -> Transition
                       next_obs=next_state.obs, termination=next_state.info["termination"],
                       truncation=next_state.info["truncation"], ood=next_state.metrics["ood"],
                       return_to_go=jnp.zeros_like(next_state.reward),
-                      uncertainty=jnp.zeros_like(next_state.reward))
+                      uncertainty=jnp.zeros_like(next_state.reward),
+                      obs_ood=state.metrics["ood"])
 
 
 def reset_where_done(done: jax.Array, start: State, state: State) -> State:

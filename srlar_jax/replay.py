@@ -36,9 +36,12 @@ class Transition:
     ``termination`` (the MDP ended: no bootstrap) and ``truncation`` (the time limit cut the
     episode: bootstrap from ``next_obs``) are kept apart. ``next_obs`` is the true next
     observation, before any reset. ``ood`` says whether the next state is out of the
-    training distribution; ``return_to_go`` holds the per-transition return estimate
-    Z^pi(s, a) (DESIGN.md, "Returns and bins"; zeros until the abstraction fills it);
-    ``uncertainty`` SeRO's u(s) of ``obs`` (zeros unless the method is sero).
+    training distribution (the env zeroes the reward of such a transition: the aux rewards
+    replace it there); ``obs_ood`` whether the state of ``obs`` is (the states the KL of Eq. 3
+    keeps to pi_pre are those with ``obs_ood == 0``); ``return_to_go`` holds the
+    per-transition return estimate Z^pi(s, a) (DESIGN.md, "Returns and bins"; zeros until the
+    abstraction fills it); ``uncertainty`` SeRO's u(s) of ``obs`` (zeros unless the method is
+    sero).
     """
 
     obs: jax.Array
@@ -50,6 +53,7 @@ class Transition:
     ood: jax.Array
     return_to_go: jax.Array
     uncertainty: jax.Array  # SeRO's u(obs) under the frozen original actor; 0 otherwise
+    obs_ood: jax.Array  # whether the state of obs (not of next_obs) is out of distribution
 
 
 def flatten_time(tree: Any) -> Any:

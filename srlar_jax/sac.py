@@ -59,7 +59,8 @@ class SACConfig:
     """beta of SRL-AR's Eq. 3: weight of KL(pi(.|s) || pi_pre(.|s)) in the actor loss, pi_pre
     being the frozen reference policy in the state; 0 switches the term off."""
     kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
-    """Which batch states the KL term averages over: those with `ood == 0`, or all."""
+    """Which batch states the KL term averages over: those with `obs_ood == 0` (the state
+    the policy acts in is in distribution), or all."""
     kl_start_update: int = 0
     """The KL term enters the actor loss from this gradient update on (`num_updates >=
     kl_start_update`); before, its weight is 0 (the KL is still computed and logged). 0: from
@@ -228,8 +229,10 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
             ref_obs = normalize(state.reference_normalizer, batch.obs)
         reference = None
         if config.kl_beta > 0:
-            weight = (1.0 - batch.ood if config.kl_where == "in_distribution"
-                      else jnp.ones_like(batch.ood))
+            # The states the policy acts in: obs_ood (batch.ood is the next state's, which
+            # would count the last OOD step of every turn-over and leave out every fall).
+            weight = (1.0 - batch.obs_ood if config.kl_where == "in_distribution"
+                      else jnp.ones_like(batch.obs_ood))
             reference = jax.lax.stop_gradient(
                 (*actor.apply(state.reference_policy_params, ref_obs), weight))
         consolidation = None

@@ -146,7 +146,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     def example_transition():
         z = jnp.zeros(())
         return Transition(jnp.zeros(obs_size), jnp.zeros(env.action_size), z,
-                          jnp.zeros(obs_size), z, z, z, z, z)
+                          jnp.zeros(obs_size), z, z, z, z, z, z)
 
     def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
         """Steps all envs, records transitions with the true next obs, resets finished envs to

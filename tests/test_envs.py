@@ -146,6 +146,20 @@ def test_termination_rules_on_constructed_states():
     assert float(s.info["termination"]) == 1 and float(s.info["truncation"]) == 0
 
 
+def test_transition_flags_the_ood_of_both_of_its_states():
+    # obs_ood is the state's own flag (the KL of Eq. 3 uses it), ood the next state's (the
+    # reward zeroing and the aux rewards use it): a turn-over step is (1, 0), a fall (0, 1).
+    flipped = jax.jit(envs.make("ant", "recover").reset)(jax.random.PRNGKey(0))
+    upright = jax.jit(envs.make("ant", "train").reset)(jax.random.PRNGKey(0))
+    a = jnp.zeros(8)
+    for s, s_next, want in ((flipped, upright, (1, 0)), (upright, flipped, (0, 1)),
+                            (upright, upright, (0, 0))):
+        tr = envs.transition(s, a, s_next)
+        assert (float(tr.obs_ood), float(tr.ood)) == want
+        np.testing.assert_array_equal(tr.obs, s.obs)
+        np.testing.assert_array_equal(tr.next_obs, s_next.obs)
+
+
 def test_time_limit_truncates_without_terminating():
     env = envs.make("ant", "train", episode_length=3)
     s = jax.jit(env.reset)(jax.random.PRNGKey(0))

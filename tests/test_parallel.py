@@ -59,7 +59,7 @@ def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
         batch = Transition(jax.random.normal(k[0], (b, 5)), jax.random.uniform(k[1], (b, 2), minval=-1),
                            jax.random.normal(k[2], (b,)), jax.random.normal(k[3], (b, 5)),
                            (jax.random.uniform(k[4], (b,)) < 0.1).astype(jnp.float32),
-                           jnp.zeros(b), jnp.zeros(b), jnp.zeros(b), jnp.zeros(b))
+                           jnp.zeros(b), jnp.zeros(b), jnp.zeros(b), jnp.zeros(b), jnp.zeros(b))
         state = sac.init(k[5])
         state = state.replace(normalizer=state.normalizer.update(batch.obs))
         one, _ = jax.jit(sac.update)(state, batch, k[6])

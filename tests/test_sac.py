@@ -62,7 +62,7 @@ def _probe_batch(obs, next_obs, reward, termination, n=64, key=None):
     return Transition(obs=jnp.broadcast_to(o, (n,) + o.shape), action=action,
                       reward=f(reward), next_obs=jnp.broadcast_to(jnp.asarray(next_obs, jnp.float32), (n,) + o.shape),
                       termination=f(termination), truncation=f(0.0), ood=f(0.0),
-                      return_to_go=f(0.0), uncertainty=f(0.0))
+                      return_to_go=f(0.0), uncertainty=f(0.0), obs_ood=f(0.0))
 
 
 # Fixed, negligible temperature: the soft value equals the plain value, so the answers below
@@ -132,7 +132,7 @@ def test_probe_actor_finds_the_best_action():
 def test_update_is_pure():
     sac = make_sac(3, 2, SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
     state = sac.init(jax.random.PRNGKey(0))
-    batch = Transition(*(jnp.ones((16,) + s) for s in [(3,), (2,), (), (3,), (), (), (), (), ()]))
+    batch = Transition(*(jnp.ones((16,) + s) for s in [(3,), (2,), (), (3,), (), (), (), (), (), ()]))
     s1, m1 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
     s2, m2 = jax.jit(sac.update)(state, batch, jax.random.PRNGKey(1))
     jax.tree.map(np.testing.assert_array_equal, s1, s2)
@@ -150,7 +150,7 @@ def test_kl_term_pulls_the_policy_to_the_reference():
     state = state.replace(reference_policy_params=ref)
     obs = jax.random.normal(jax.random.PRNGKey(2), (64, 2))
     batch = Transition(obs, jnp.zeros((64, 1)), jnp.zeros(64), obs, jnp.ones(64), jnp.zeros(64),
-                       jnp.zeros(64), jnp.zeros(64), jnp.zeros(64))
+                       jnp.zeros(64), jnp.zeros(64), jnp.zeros(64), jnp.zeros(64))
     kl = lambda s: float(jnp.mean(networks.gaussian_kl(*sac.actor.apply(s.policy_params, obs),
                                                        *sac.actor.apply(ref, obs))))
     _, m0 = sac.update(state, batch, jax.random.PRNGKey(3))
@@ -169,7 +169,7 @@ def test_kl_term_starts_at_kl_start_update():
     obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
     batch = Transition(obs, jax.random.uniform(jax.random.PRNGKey(6), (32, 1), minval=-1),
                        jnp.ones(32), obs, jnp.zeros(32), jnp.zeros(32), jnp.zeros(32),
-                       jnp.zeros(32), jnp.zeros(32))
+                       jnp.zeros(32), jnp.zeros(32), jnp.zeros(32))
     plain, with_kl, delayed = (make_sac(2, 1, SACConfig(**base, **kw)) for kw in (
         {}, {"kl_beta": 1.0}, {"kl_beta": 1.0, "kl_start_update": 3}))
     state = plain.init(jax.random.PRNGKey(0))
@@ -194,14 +194,16 @@ def test_kl_term_starts_at_kl_start_update():
 
 
 def test_kl_term_averages_over_in_distribution_states_only_by_default():
-    # The logged KL is the mean over rows with ood == 0 (a plain NumPy reference), all rows
-    # with kl_where="everywhere", and 0 when every row is OOD.
+    # The logged KL is the mean over rows whose own state is in distribution (obs_ood == 0; a
+    # plain NumPy reference), all rows with kl_where="everywhere", and 0 when every row's
+    # state is OOD. The next state's flag (ood) is set differently and must not matter.
     base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
                 kl_beta=1.0)
     obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
-    ood = (jnp.arange(32) % 3 == 0).astype(jnp.float32)
+    obs_ood = (jnp.arange(32) % 3 == 0).astype(jnp.float32)
+    next_ood = (jnp.arange(32) % 2 == 0).astype(jnp.float32)
     batch = Transition(obs, jnp.zeros((32, 1)), jnp.zeros(32), obs, jnp.zeros(32), jnp.zeros(32),
-                       ood, jnp.zeros(32), jnp.zeros(32))
+                       next_ood, jnp.zeros(32), jnp.zeros(32), obs_ood)
     for where in ("in_distribution", "everywhere"):
         sac = make_sac(2, 1, SACConfig(kl_where=where, **base))
         state = sac.init(jax.random.PRNGKey(0))
@@ -209,10 +211,10 @@ def test_kl_term_averages_over_in_distribution_states_only_by_default():
         state = state.replace(reference_policy_params=ref)
         per_state = np.asarray(networks.gaussian_kl(*sac.actor.apply(state.policy_params, obs),
                                                     *sac.actor.apply(ref, obs)))
-        keep = np.asarray(ood) == 0 if where == "in_distribution" else np.ones(32, bool)
+        keep = np.asarray(obs_ood) == 0 if where == "in_distribution" else np.ones(32, bool)
         _, m = sac.update(state, batch, jax.random.PRNGKey(3))
         np.testing.assert_allclose(m["kl_to_pretrained"], per_state[keep].mean(), rtol=1e-5)
-        _, m = sac.update(state, batch.replace(ood=jnp.ones(32)), jax.random.PRNGKey(3))
+        _, m = sac.update(state, batch.replace(obs_ood=jnp.ones(32)), jax.random.PRNGKey(3))
         if where == "in_distribution":
             assert float(m["kl_to_pretrained"]) == 0.0
         else:

@@ -66,7 +66,7 @@ def test_uncertainty_is_zero_without_dropout_and_within_unit_interval():
 
 def _batch(n, obs, uncertainty):
     z = jnp.zeros(n)
-    return Transition(obs, jnp.zeros((n, 1)), z, obs, z, z, z, z, uncertainty)
+    return Transition(obs, jnp.zeros((n, 1)), z, obs, z, z, z, z, uncertainty, z)
 
 
 def test_consolidation_term_is_the_certainty_weighted_nll():
