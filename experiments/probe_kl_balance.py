@@ -25,7 +25,10 @@ states. The OOD states, and the first kind of in-distribution states ("after_a_r
 from recovery Ants under uniform random actions held `--hold` steps (the retraining prefill's
 exploration) for `--steps` steps: the in-distribution ones are those the Ant reached after
 turning over. The second kind ("normal_env") are the shipped anchor set's states: pi_pre's own
-rollouts in the normal env, the task the KL is there to keep.
+rollouts in the normal env, the task the KL is there to keep. The third ("turn_over_step") are
+OOD states whose next state is back in distribution: the last step of a turn-over. The
+trainer's KL counted these until session 6, because it weighted states by the buffer's `ood`
+flag, which is the next state's; it now uses `Transition.obs_ood`.
 
     python experiments/probe_kl_balance.py RUN_DIR [RUN_DIR ...] [--envs 128] [--out F.json]
 """
