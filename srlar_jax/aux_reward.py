@@ -9,8 +9,11 @@ index, on the device; with phi the current encoder,
 
 The distances of a whole batch to all anchors are one (B, |B+| N + N) matrix. A bin that holds
 no candidate contributes nothing (its anchors are masked), as the paper's sum over an empty bin
-would. As written in the paper the sums are not averaged, so with |B+| bins r_aux is of the
-order alpha / |B+| when phi is equidistant from both sets.
+would. When the whole of B+ (or B-) holds no candidate, Eq. 2 is undefined (a ratio with an
+empty sum); r_aux is then 0, not alpha * dis(B-) / eps clipped to the maximum, which would pay
+the largest aux reward exactly when nothing in the data is known to be good. As written in the
+paper the sums are not averaged, so with |B+| bins r_aux is of the order alpha / |B+| when phi
+is equidistant from both sets.
 """
 
 from __future__ import annotations
@@ -33,9 +36,12 @@ class Anchors(NamedTuple):
     negative_mask: jax.Array  # () bool
 
 
-def sample_anchors(key, bins, valid, num_bins: int, num_positive_bins: int, n: int) -> Anchors:
+def sample_anchors(key, bins, valid, num_bins: int, num_positive_bins: int, n: int,
+                   negative_valid=None) -> Anchors:
     """N indices per bin of B+ (uniform among the valid candidates in that bin) and N from B-
-    (uniform among the valid candidates in any bin of B-). `bins` and `valid` are (M,)."""
+    (uniform among the candidates in any bin of B- that are valid and, if given,
+    `negative_valid`: e.g. replay rows only, as DESIGN.md draws B- from the replay data).
+    `bins`, `valid` and `negative_valid` are (M,)."""
     k_pos, k_neg = jax.random.split(key)
     pos_bins = jnp.arange(num_bins - num_positive_bins, num_bins)
     in_bin = (bins[None, :] == pos_bins[:, None]) & valid[None, :]  # (|B+|, M)
@@ -48,6 +54,8 @@ def sample_anchors(key, bins, valid, num_bins: int, num_positive_bins: int, n: i
 
     positive = jax.vmap(draw)(jax.random.split(k_pos, num_positive_bins), in_bin)
     neg_mask = valid & (bins < num_bins - num_positive_bins)
+    if negative_valid is not None:
+        neg_mask = neg_mask & negative_valid
     negative = draw(k_neg, neg_mask)
     return Anchors(positive, jnp.any(in_bin, axis=1), negative, jnp.any(neg_mask))
 
@@ -62,6 +70,11 @@ def distance_sums(phi, pos_anchors, pos_mask, neg_anchors, neg_mask, dis: Distan
     return jnp.sum(dist[:, : p * n], axis=1), jnp.sum(dist[:, p * n:], axis=1)
 
 
-def aux_reward(dis_plus, dis_minus, alpha: float, max_reward: float, eps: float = 1e-6):
-    """Eq. 2: alpha * dis(., B-) / dis(., B+), clipped to [0, max_reward]."""
-    return jnp.clip(alpha * dis_minus / (dis_plus + eps), 0.0, max_reward)
+def aux_reward(dis_plus, dis_minus, alpha: float, max_reward: float, eps: float = 1e-6,
+               anchors: Anchors | None = None):
+    """Eq. 2: alpha * dis(., B-) / dis(., B+), clipped to [0, max_reward]. Given the `anchors`
+    the distances were summed over, 0 where B+ or B- held no candidate (Eq. 2 undefined)."""
+    r = jnp.clip(alpha * dis_minus / (dis_plus + eps), 0.0, max_reward)
+    if anchors is not None:
+        r = jnp.where(jnp.any(anchors.positive_mask) & anchors.negative_mask, r, 0.0)
+    return r

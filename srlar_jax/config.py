@@ -97,6 +97,22 @@ class RetrainConfig:
     paper does not say; SeRO always resets it). The shipped Ant pi_pre's alpha is about 0.05
     and its flipped-state actions are saturated, so without a reset it hardly explores where
     it has to (experiments/results/2026-12-13-retrain/ant-flip-probe.md)."""
+    freeze_normalizer: bool = True
+    """Keep pi_pre's observation normaliser fixed while retraining (every method). pi_pre's
+    networks were trained on its statistics, and the KL's reference pi_pre sees them; updating
+    them with flipped observations shrinks an upright Ant's orientation inputs (the Ant's
+    torso-quaternion x std 0.083 -> 0.17 after a 2^20-step prefill at the spawn pose, computed
+    from the shipped statistics), so the same parameters act differently from pi_pre from the
+    first update on. False updates it as in the training phase (sessions 1-6 did)."""
+    label_critic: Literal["pretrained", "current"] = "pretrained"
+    """Which critic bootstraps the return labels Z of Eq. 1's bins: pi_pre's target critic,
+    frozen (with pi_pre's action), or the one being retrained. The retrained critic learns the
+    aux reward too, so with "current" the labels of flipped states carry the value of future
+    aux reward: in run 6 (experiments/results/2026-12-13-retrain/) the B+ share of srlar's
+    batches, almost all flipped states, rose to 0.52-0.66 and r_aux with it (to 6.5 a step, Q
+    to 700), rewarding the agent for staying flipped. pi_pre's critic values the original task
+    only: flipped states median -245, its anchor states 196 (shipped Ant). DESIGN.md: "OOD
+    samples land in B- because their reward is 0"."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max]."""
     num_positive_bins: int = 2
@@ -334,6 +350,8 @@ def validate(c: Config) -> None:
              f"must be in_distribution or everywhere, got {r.kl_where!r}")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
+    _require(r.label_critic in ("pretrained", "current"), "retrain.label_critic",
+             f"must be pretrained or current, got {r.label_critic!r}")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
              f"must be ood or everywhere, got {r.aux_reward_where!r}")
     _require(r.distance in ("euclidean", "cosine"), "retrain.distance",

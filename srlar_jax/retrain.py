@@ -42,11 +42,12 @@ class RetrainState:
     encoder_opt_state: optax.OptState
     return_range: abstraction.ReturnRange
     anchor_set: AnchorSet
+    label_q_params: dict  # pi_pre's target critic, frozen: V(s') of the return labels
 
 
 class Retrainer(NamedTuple):
     init: Callable[[SACState, jax.Array], RetrainState]
-    label_returns: Callable[[SACState, Transition], Transition]  # time-major chunk
+    label_returns: Callable[[SACState, RetrainState, Transition], Transition]  # time-major chunk
     observe_returns: Callable[[RetrainState, Transition], RetrainState]
     update: Callable  # (sac_state, retrain_state, batch, key) -> (sac_state, retrain_state, metrics)
     encoder: networks.Encoder
@@ -71,22 +72,24 @@ def make_anchor_collector(config: Config, train_env: envs.RecoveryEnv, sac: SAC
             return envs.reset_where_done(n.done > 0, start, n), envs.transition(state, a, n)
 
         _, trs = jax.lax.scan(one, start, jax.random.split(k_roll, r.anchor_steps))
-        trs = replay.flatten_time(label_returns(sac_state, trs))
+        trs = replay.flatten_time(label_returns(sac_state.policy_params, sac_state.normalizer,
+                                                sac_state.target_q_params, trs))
         return AnchorSet(trs.obs, trs.action, trs.return_to_go)
 
     return collect
 
 
-def make_return_labeller(config: Config, sac: SAC) -> Callable[[SACState, Transition], Transition]:
-    """`label(sac_state, trs)` fills `return_to_go` of a time-major (T, n_envs) chunk: Z^pi by
-    a reverse scan, cut at terminations, bootstrapped at truncations and the chunk's end with
-    V(s') ~ min_i Q_target_i(s', tanh(mean pi(s')))."""
+def make_return_labeller(config: Config, sac: SAC) -> Callable:
+    """`label(policy_params, normalizer, target_q_params, trs)` fills `return_to_go` of a
+    time-major (T, n_envs) chunk: Z^pi by a reverse scan, cut at terminations, bootstrapped at
+    truncations and the chunk's end with V(s') ~ min_i Q_target_i(s', tanh(mean pi(s'))) of
+    the given policy, its normaliser and target critic."""
     gamma = config.sac.discount
 
-    def label(sac_state, trs: Transition) -> Transition:
-        o = sac.normalize(sac_state.normalizer, trs.next_obs)
-        mean, _ = sac.actor.apply(sac_state.policy_params, o)
-        v = jnp.min(sac.critic.apply(sac_state.target_q_params, o, jnp.tanh(mean)), axis=-1)
+    def label(policy_params, normalizer, target_q_params, trs: Transition) -> Transition:
+        o = sac.normalize(normalizer, trs.next_obs)
+        mean, _ = sac.actor.apply(policy_params, o)
+        v = jnp.min(sac.critic.apply(target_q_params, o, jnp.tanh(mean)), axis=-1)
         z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)
         return trs.replace(return_to_go=z)
 
@@ -107,8 +110,17 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)
 
-    label_returns = make_return_labeller(config, sac)
+    label = make_return_labeller(config, sac)
     collect_anchor_set = make_anchor_collector(config, train_env, sac)
+
+    def label_returns(sac_state: SACState, rstate: RetrainState, trs: Transition) -> Transition:
+        """Z of a collected chunk, bootstrapped with pi_pre's frozen target critic (and pi_pre's
+        action and normaliser) or with the live ones (`retrain.label_critic`)."""
+        if r.label_critic == "pretrained":
+            return label(sac_state.reference_policy_params, sac_state.reference_normalizer,
+                         rstate.label_q_params, trs)
+        return label(sac_state.policy_params, sac_state.normalizer, sac_state.target_q_params,
+                     trs)
 
     def init(sac_state: SACState, key) -> RetrainState:
         k_anchor, k_enc, k_disc = jax.random.split(key, 3)
@@ -118,7 +130,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                   "discriminator": discriminator.init(k_disc, jnp.zeros((1, r.embed_dim)),
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
-        return RetrainState(params, opt.init(params), rng, anchors)
+        # sac_state holds pi_pre's networks here (the trainer loads them before this init).
+        return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
         return rstate.replace(return_range=rstate.return_range.update(trs.return_to_go))
@@ -149,8 +162,11 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
                 params, e_obs, e_act, perm, e_bins, e_pos)
 
+            # B+ from the anchor set and the batch, B- from the batch (replay) rows only: the
+            # anchor set is pi_pre upright, not the low-return OOD data B- stands for.
+            from_replay = jnp.arange(pool_bins.shape[0]) >= aset.obs.shape[0]
             anchors = aux_reward.sample_anchors(k_anchor, pool_bins, jnp.ones_like(pool_bins, bool),
-                                                K, P, N)
+                                                K, P, N, negative_valid=from_replay)
             idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
             phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
                                        pool_act[idx])
@@ -159,7 +175,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
                 phi_anchor[P * N:], anchors.negative_mask, r.distance)
             r_aux = jax.lax.stop_gradient(
-                aux_reward.aux_reward(d_plus, d_minus, r.aux_alpha, r.max_aux_reward))
+                aux_reward.aux_reward(d_plus, d_minus, r.aux_alpha, r.max_aux_reward,
+                                      anchors=anchors))
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
 
@@ -169,6 +186,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             metrics = {"retrain/aux_reward": jnp.mean(r_aux),
                        "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
                        "retrain/positive_fraction": jnp.mean(e_pos[:b]),
+                       # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
+                       "retrain/aux_reward_defined": (jnp.any(anchors.positive_mask)
+                                                      & anchors.negative_mask).astype(jnp.float32),
                        "encoder/loss": enc_loss, **enc_m}
         sac_state, sac_metrics = sac.update(sac_state, batch, key)
         return sac_state, rstate, {**sac_metrics, **metrics}

@@ -197,10 +197,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         elif use_sero:
             sstate = sero.observe(sstate, sac_state, trs.obs, key)
         if label_returns:
-            trs = retrainer.label_returns(sac_state, trs)
+            trs = retrainer.label_returns(sac_state, rstate, trs)
             rstate = retrainer.observe_returns(rstate, trs)
         trs = shard_data(replay.shard_rows(trs, shards))
-        if config.sac.normalize_observations:
+        if config.sac.normalize_observations and not (recover and config.retrain.freeze_normalizer):
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
         return sac_state, rstate, sstate, buffer.add(buf, trs)
 

@@ -29,6 +29,38 @@ def test_an_empty_bin_is_masked():
     assert np.array_equal(np.asarray(a.positive_mask), [False, True])  # bin 3 is empty
 
 
+def test_negatives_can_be_restricted_to_some_rows():
+    # B- drawn only where negative_valid is set (the replay rows); B+ is unaffected.
+    bins = jnp.array([0, 1, 0, 4, 1, 4, 2, 3])
+    replay = jnp.arange(8) >= 4
+    a = aux_reward.sample_anchors(jax.random.PRNGKey(2), bins, jnp.ones(8, bool), 5, 2, 500,
+                                  negative_valid=replay)
+    assert set(np.asarray(a.negative).tolist()) == {4, 6}  # bins 1 and 2 among rows 4-7
+    assert set(np.asarray(a.positive[1]).tolist()) == {3, 5}  # bin 4 from every row
+    none = aux_reward.sample_anchors(jax.random.PRNGKey(2), bins, jnp.ones(8, bool), 5, 2, 8,
+                                     negative_valid=jnp.zeros(8, bool))
+    assert not bool(none.negative_mask)
+
+
+def test_reward_is_zero_where_b_plus_or_b_minus_is_empty():
+    # Eq. 2 is undefined without anchors on one side: 0, not the clip maximum.
+    dp, dm = jnp.asarray([0.0, 0.0]), jnp.asarray([3.0, 0.0])
+    assert np.all(np.asarray(aux_reward.aux_reward(dp, dm, 1.0, 10.0)) == [10.0, 0.0])  # maskless
+    bins = jnp.array([0, 1, 2, 2])  # K=5, P=2: bins 3 and 4 empty
+    empty_pos = aux_reward.sample_anchors(jax.random.PRNGKey(3), bins, jnp.ones(4, bool), 5, 2, 4)
+    assert not bool(jnp.any(empty_pos.positive_mask))
+    assert np.all(np.asarray(aux_reward.aux_reward(dp, dm, 1.0, 10.0, anchors=empty_pos)) == 0.0)
+    bins = jnp.array([3, 4, 4, 3])  # B- empty
+    empty_neg = aux_reward.sample_anchors(jax.random.PRNGKey(3), bins, jnp.ones(4, bool), 5, 2, 4)
+    assert not bool(empty_neg.negative_mask)
+    r = aux_reward.aux_reward(jnp.asarray([2.0]), jnp.asarray([3.0]), 1.0, 10.0, anchors=empty_neg)
+    assert float(r[0]) == 0.0
+    both = aux_reward.sample_anchors(jax.random.PRNGKey(3), jnp.array([0, 4, 3]), jnp.ones(3, bool),
+                                     5, 2, 4)
+    r = aux_reward.aux_reward(jnp.asarray([2.0]), jnp.asarray([3.0]), 1.0, 10.0, anchors=both)
+    np.testing.assert_allclose(r, 3.0 / (2.0 + 1e-6), rtol=1e-6)
+
+
 def test_distance_sums_and_reward_match_a_python_loop():
     rng = np.random.default_rng(0)
     B, P, N, D = 5, 3, 4, 6

@@ -4,10 +4,12 @@ metrics; each switch turns on exactly its parts."""
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from srlar_jax import checkpoint, config as config_lib, envs, train
+from srlar_jax.replay import Transition
 from srlar_jax.sac import SACConfig
 
 SAC_TINY = SACConfig(policy_hidden=(16,), critic_hidden=(16,))
@@ -100,7 +102,8 @@ def test_recover_phase_needs_pi_pre():
                                          ("num_bins", 0), ("kl_beta", -1.0),
                                          ("max_aux_reward", 0.0), ("encoder_hidden", (0,)),
                                          ("discriminator_hidden", ()), ("kl_where", "ood"),
-                                         ("kl_start_update", -1), ("kl_start_update", 1.5)])
+                                         ("kl_start_update", -1), ("kl_start_update", 1.5),
+                                         ("label_critic", "target")])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
@@ -122,6 +125,60 @@ def test_a_saved_anchor_set_replaces_the_rollout():
     rstate = retrain.make_retrainer(cfg, env, sac, saved).init(state, jax.random.PRNGKey(2))
     jax.tree.map(np.testing.assert_array_equal, rstate.anchor_set, saved)
     assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())
+
+
+@pytest.mark.parametrize("label_critic", ["pretrained", "current"])
+def test_return_labels_bootstrap_with_the_chosen_critic(label_critic):
+    # "pretrained": V(s') of pi_pre's frozen target critic, action and normaliser, whatever
+    # the live networks are; "current": the live ones. Reference: returns_to_go (tested
+    # against a Python loop in test_abstraction) with V computed by hand.
+    from srlar_jax import abstraction, retrain
+    from srlar_jax.sac import make_sac
+
+    cfg = _tiny("srlar")
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
+                                                               label_critic=label_critic))
+    env = envs.make(cfg.env, "train", cfg.episode_length)
+    sac = make_sac(env.observation_size, env.action_size, cfg.sac)
+    pre, live = sac.init(jax.random.PRNGKey(0)), sac.init(jax.random.PRNGKey(1))
+    k = jax.random.split(jax.random.PRNGKey(2), 8)
+    obs_size = env.observation_size
+    shifted = live.normalizer.update(3.0 + jax.random.normal(k[0], (50, obs_size)))
+    saved = retrain.AnchorSet(jax.random.normal(k[1], (7, obs_size)),
+                              jax.random.normal(k[2], (7, env.action_size)),
+                              jax.random.normal(k[3], (7,)))
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(pre, jax.random.PRNGKey(3))  # init sees pi_pre's networks
+    # Retraining moved on: new policy, critic and normaliser; pi_pre stays the reference.
+    state = live.replace(normalizer=shifted, reference_policy_params=pre.policy_params,
+                         reference_normalizer=pre.normalizer)
+    T, n = 5, 3
+    trs = Transition(jax.random.normal(k[4], (T, n, obs_size)), jnp.zeros((T, n, env.action_size)),
+                     jax.random.normal(k[5], (T, n)), jax.random.normal(k[6], (T, n, obs_size)),
+                     (jax.random.uniform(k[7], (T, n)) < 0.2).astype(jnp.float32),
+                     jnp.zeros((T, n)), jnp.zeros((T, n)), jnp.zeros((T, n)), jnp.zeros((T, n)),
+                     jnp.zeros((T, n)))
+    got = retrainer.label_returns(state, rstate, trs).return_to_go
+    src = pre if label_critic == "pretrained" else state
+    o = sac.normalize(src.normalizer, trs.next_obs)
+    mean, _ = sac.actor.apply(src.policy_params, o)
+    v = jnp.min(sac.critic.apply(src.target_q_params, o, jnp.tanh(mean)), axis=-1)
+    want = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v,
+                                     cfg.sac.discount)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    other = state if label_critic == "pretrained" else pre
+    o = sac.normalize(other.normalizer, trs.next_obs)
+    v_other = jnp.min(sac.critic.apply(other.target_q_params, o,
+                                       jnp.tanh(sac.actor.apply(other.policy_params, o)[0])), -1)
+    assert float(jnp.max(jnp.abs(v_other - v))) > 1e-3  # the two choices differ here
+
+
+def test_retraining_keeps_pi_pres_normaliser(runs):
+    # retrain.freeze_normalizer (default): every method leaves the loaded statistics alone.
+    for method in config_lib.METHODS:
+        pre = _pi_pre(_tiny(method))
+        rs, _ = runs[method]
+        jax.tree.map(np.testing.assert_array_equal, rs.sac.normalizer, pre["normalizer"])
 
 
 @pytest.mark.parametrize("reset", [False, True])
