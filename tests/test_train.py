@@ -268,7 +268,9 @@ def test_memory_estimate_and_refusal_before_allocation(tmp_path):
     cfg = config_lib.preset("hopper", "demo")
     est = train.memory_estimate(cfg)
     env = train.envs.make("hopper", "train")
-    row = 4 * (2 * env.observation_size + env.action_size + 6)
+    # float32: obs, next_obs, action and 7 scalars (reward, termination, truncation, ood,
+    # return_to_go, uncertainty, obs_ood).
+    row = 4 * (2 * env.observation_size + env.action_size + 7)
     assert est["replay_buffer"] == cfg.buffer_size * row
     assert est["total"] == est["replay_buffer"] + est["env_states"] > 0
     # 10^11 transitions cannot fit this machine: refused at once, nothing written.
