@@ -13,15 +13,15 @@ then on it acts with one of
 - `zero`: zero actions (no control cost; the Ant lies still on whatever it landed on),
 - `pi_pre`: the shipped pretrained policy, deterministic (its mean action).
 The pre-return actions are the same for the three (same key, same MJX steps), so the three
-differ only after the return.
+differ only after the return. For each, over the envs that returned: the OOD-zeroed reward
+summed from the return to the end of the episode (re-flip or 1000 steps), the steps spent in
+distribution, and the fraction that left the distribution again (a termination; the rest ran
+to the time limit).
 
 With `--before RUN_DIR` the actions before the first return come from that retraining run's
 final policy instead (sampled, as it acted in training), and `random` after the return becomes
 `same`: that policy carries on. `pi_pre` after it is then the combination a KL to pi_pre in
-distribution aims at: the retrained policy's turn-over, then pi_pre's walk. For each, over the envs that returned: the OOD-zeroed reward
-summed from the return to the end of the episode (re-flip or 1000 steps), the steps spent in
-distribution, and the fraction that left the distribution again (a termination; the rest ran
-to the time limit).
+distribution aims at: the retrained policy's turn-over, then pi_pre's walk.
 
     python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--out F.json]
 """

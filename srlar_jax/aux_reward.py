@@ -70,11 +70,16 @@ def distance_sums(phi, pos_anchors, pos_mask, neg_anchors, neg_mask, dis: Distan
     return jnp.sum(dist[:, : p * n], axis=1), jnp.sum(dist[:, p * n:], axis=1)
 
 
+def defined(anchors: Anchors) -> jax.Array:
+    """Whether Eq. 2 is defined for these anchors: B+ and B- each held a candidate."""
+    return jnp.any(anchors.positive_mask) & anchors.negative_mask
+
+
 def aux_reward(dis_plus, dis_minus, alpha: float, max_reward: float, eps: float = 1e-6,
                anchors: Anchors | None = None):
     """Eq. 2: alpha * dis(., B-) / dis(., B+), clipped to [0, max_reward]. Given the `anchors`
     the distances were summed over, 0 where B+ or B- held no candidate (Eq. 2 undefined)."""
     r = jnp.clip(alpha * dis_minus / (dis_plus + eps), 0.0, max_reward)
     if anchors is not None:
-        r = jnp.where(jnp.any(anchors.positive_mask) & anchors.negative_mask, r, 0.0)
+        r = jnp.where(defined(anchors), r, 0.0)
     return r

@@ -187,8 +187,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                        "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
                        "retrain/positive_fraction": jnp.mean(e_pos[:b]),
                        # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
-                       "retrain/aux_reward_defined": (jnp.any(anchors.positive_mask)
-                                                      & anchors.negative_mask).astype(jnp.float32),
+                       "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
                        "encoder/loss": enc_loss, **enc_m}
         sac_state, sac_metrics = sac.update(sac_state, batch, key)
         return sac_state, rstate, {**sac_metrics, **metrics}
