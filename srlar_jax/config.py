@@ -102,8 +102,9 @@ class RetrainConfig:
     networks were trained on its statistics, and the KL's reference pi_pre sees them; updating
     them with flipped observations shrinks an upright Ant's orientation inputs (the Ant's
     torso-quaternion x std 0.083 -> 0.17 after a 2^20-step prefill at the spawn pose, computed
-    from the shipped statistics), so the same parameters act differently from pi_pre from the
-    first update on. False updates it as in the training phase (sessions 1-6 did)."""
+    from the shipped statistics by experiments/probe_retrain_inputs.py), so the same
+    parameters act differently from pi_pre from the first update on. False updates it as in
+    the training phase (sessions 1-6 did)."""
     label_critic: Literal["pretrained", "current"] = "pretrained"
     """Which critic bootstraps the return labels Z of Eq. 1's bins: pi_pre's target critic,
     frozen (with pi_pre's action), or the one being retrained. The retrained critic learns the
@@ -111,8 +112,9 @@ class RetrainConfig:
     aux reward: in run 6 (experiments/results/2026-12-13-retrain/) the B+ share of srlar's
     batches, almost all flipped states, rose to 0.52-0.66 and r_aux with it (to 6.5 a step, Q
     to 700), rewarding the agent for staying flipped. pi_pre's critic values the original task
-    only: flipped states median -245, its anchor states 196 (shipped Ant). DESIGN.md: "OOD
-    samples land in B- because their reward is 0"."""
+    only: flipped states median -245, its anchor states 198 (shipped Ant,
+    experiments/probe_retrain_inputs.py). DESIGN.md: "OOD samples land in B- because their
+    reward is 0"."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max]."""
     num_positive_bins: int = 2
