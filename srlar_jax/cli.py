@@ -396,10 +396,13 @@ def _main(argv=None) -> int:
         start_chunk = int(done[-1].name.split("_")[1])
         print(f"  resuming from {done[-1]} (chunk {start_chunk} of {cfg.num_chunks})", flush=True)
     else:
-        rs = jax.block_until_ready(init(keys))
+        init_compiled = init.lower(keys).compile()
+        parallel.barrier("init compiled")  # every process's first collective at once
+        rs = jax.block_until_ready(init_compiled(keys))
         start_chunk = 0
     t_init = time.time() - t0
     chunk, t_compile = compiling.result()
+    parallel.barrier("chunk compiled")
     t_first = time.time() - t0
     print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s (beside init); first "
           f"training step at {t_first:.1f}s", flush=True)

@@ -55,6 +55,27 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     return True
 
 
+# How long a process waits at `barrier` for the others (their compiles run at their own pace:
+# minutes on a loaded CPU host).
+BARRIER_TIMEOUT_S = 1800
+
+
+def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
+    """Wait until every process of a multi-host run reaches `barrier(name)`; a no-op in a
+    one-process run.
+
+    Call it between compiling a program and running it for the first time. The first run of
+    a program with cross-process collectives sets up their communicators, and on CPU hosts
+    Gloo gives that set-up a fixed 30 s: a process whose compile finished more than 30 s before
+    another's would fail with "Gloo context initialization failed: DEADLINE_EXCEEDED". This
+    barrier is the coordination service's (no collective, no compile), with its own limit."""
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the client `jax.distributed.initialize` made
+
+    distributed.global_state.client.wait_at_barrier(f"srlar_jax:{name}", int(timeout_s * 1000))
+
+
 def make_mesh(config: Config, devices=None) -> Mesh:
     """The ("seeds", "data") mesh of the first `config.devices` devices."""
     devices = list(jax.devices() if devices is None else devices)

@@ -134,9 +134,24 @@ def test_cli_runs_on_4_devices_and_resumes_on_2(tmp_path):
     assert len(rows) == 1 + 3  # header + one row per chunk (one seed)
 
 
+# The CLI with process 1 held back 35 s after `jax.distributed.initialize`: longer than the
+# 30 s Gloo gives a collective's first set-up, so it passes only if the processes wait for each
+# other before their first collective (`parallel.barrier`). Without that wait the run fails
+# as it once did in CI, where two processes compiling on two cores drifted that far apart.
+_LAGGING_CLI = (
+    "import sys, time, jax\n"
+    "from srlar_jax import cli, train as train_lib\n"
+    "make = train_lib.make_trainer\n"
+    "def lagging(*a, **k):\n"
+    "    time.sleep(35 if jax.process_index() == 1 else 0)\n"
+    "    return make(*a, **k)\n"
+    "train_lib.make_trainer = lagging\n"
+    "raise SystemExit(cli.main(sys.argv[1:]))\n")
+
+
 def test_cli_runs_as_two_processes_of_two_devices(tmp_path):
     """Multi-host on one machine: 2 processes x 2 host devices (gloo collectives), one
-    coordinator; process 0 writes the run directory."""
+    coordinator, one process well behind the other; process 0 writes the run directory."""
     import socket
 
     with socket.socket() as s:
@@ -145,7 +160,7 @@ def test_cli_runs_as_two_processes_of_two_devices(tmp_path):
     run = tmp_path / "run"
     two = {**FOUR, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     procs = [subprocess.Popen(
-        [sys.executable, "-m", "srlar_jax.train", *TINY, "--devices", "4", "--coordinator",
+        [sys.executable, "-c", _LAGGING_CLI, *TINY, "--devices", "4", "--coordinator",
          f"localhost:{port}", "--num-processes", "2", "--process-id", str(i), "--run-dir", str(run)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=two) for i in range(2)]
     outs = [p.communicate(timeout=900)[0] for p in procs]
