@@ -115,8 +115,17 @@ class RetrainConfig:
     only: flipped states median -245, its anchor states 198 (shipped Ant,
     experiments/probe_retrain_inputs.py). DESIGN.md: "OOD samples land in B- because their
     reward is 0"."""
+    return_range: Literal["running", "anchor_set"] = "running"
+    """[R_min, R_max] that the K bins split. "running": the running extremes of the anchor set
+    and every replay label (DESIGN.md, Algorithm 1); one extreme label lowers R_min for good.
+    "anchor_set": the anchor set's label range, fixed (labels outside it go to the end bins),
+    so flipped labels cannot stretch the bins; not in the paper. On the shipped Ant with
+    pi_pre's critic the prefill's flipped labels reach -1770 (median -193), which puts B+'s
+    edge at -52 and 12% of the flipped rows in B+ before the first update, 51% once R_min
+    reaches -2500; with the anchor set's range [-60, 377] the edge is 290 and no prefill row
+    is in B+ (experiments/probe_return_bins.py)."""
     num_bins: int = 10
-    """K: equal-width return bins over [R_min, R_max]."""
+    """K: equal-width return bins over [R_min, R_max] (`return_range`)."""
     num_positive_bins: int = 2
     """|B+|: the top bins; the rest are B-."""
     anchors_per_bin: int = 8
@@ -354,6 +363,8 @@ def validate(c: Config) -> None:
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
     _require(r.label_critic in ("pretrained", "current"), "retrain.label_critic",
              f"must be pretrained or current, got {r.label_critic!r}")
+    _require(r.return_range in ("running", "anchor_set"), "retrain.return_range",
+             f"must be running or anchor_set, got {r.return_range!r}")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
              f"must be ood or everywhere, got {r.aux_reward_where!r}")
     _require(r.distance in ("euclidean", "cosine"), "retrain.distance",

@@ -134,6 +134,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
+        if r.return_range == "anchor_set":  # fixed at the anchor set's range by init
+            return rstate
         return rstate.replace(return_range=rstate.return_range.update(trs.return_to_go))
 
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key):
@@ -188,6 +190,10 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                        "retrain/positive_fraction": jnp.mean(e_pos[:b]),
                        # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
                        "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
+                       # The running range the K bins split, and B+'s lower edge: one extreme
+                       # label stretches the range and moves rows across that edge.
+                       "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
+                       "retrain/positive_edge": rng.r_min + (K - P) / K * (rng.r_max - rng.r_min),
                        "encoder/loss": enc_loss, **enc_m}
         sac_state, sac_metrics = sac.update(sac_state, batch, key)
         return sac_state, rstate, {**sac_metrics, **metrics}

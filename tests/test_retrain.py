@@ -70,7 +70,16 @@ def test_each_method_runs_and_logs_the_recovery_metrics(runs, method):
         # Every stored transition carries its return label; the range covers anchors and data.
         z = rs.buffer.data.return_to_go[: int(rs.buffer.size)]
         assert np.any(z != 0)
-        assert rs.retrain.return_range.r_min <= z.min() and z.max() <= rs.retrain.return_range.r_max
+        rng = rs.retrain.return_range
+        assert rng.r_min <= z.min() and z.max() <= rng.r_max
+        # The logged range is a chunk mean of the running extremes, so it lies inside the
+        # final one and never narrows from chunk to chunk; B+'s edge is (K - P) / K up it.
+        lo, hi, edge = m["retrain/return_min"], m["retrain/return_max"], m["retrain/positive_edge"]
+        tol = 1e-5 * (abs(rng.r_min) + abs(rng.r_max))  # a float32 mean of equal values
+        assert np.all(rng.r_min - tol <= lo) and np.all(hi <= rng.r_max + tol) and np.all(lo < hi)
+        assert np.all(np.diff(lo) <= tol) and np.all(np.diff(hi) >= -tol)
+        np.testing.assert_allclose(edge, lo + (r.num_bins - r.num_positive_bins) / r.num_bins
+                                   * (hi - lo), rtol=1e-5, atol=1e-5)
 
 
 def test_pi_pre_stays_frozen_while_the_policy_moves(runs):
@@ -103,7 +112,8 @@ def test_recover_phase_needs_pi_pre():
                                          ("max_aux_reward", 0.0), ("encoder_hidden", (0,)),
                                          ("discriminator_hidden", ()), ("kl_where", "ood"),
                                          ("kl_start_update", -1), ("kl_start_update", 1.5),
-                                         ("label_critic", "target")])
+                                         ("label_critic", "target"),
+                                         ("return_range", "quantile")])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
@@ -125,6 +135,30 @@ def test_a_saved_anchor_set_replaces_the_rollout():
     rstate = retrain.make_retrainer(cfg, env, sac, saved).init(state, jax.random.PRNGKey(2))
     jax.tree.map(np.testing.assert_array_equal, rstate.anchor_set, saved)
     assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())
+
+
+@pytest.mark.parametrize("return_range", ["running", "anchor_set"])
+def test_return_range_follows_the_labels_or_stays_at_the_anchor_sets(return_range):
+    from srlar_jax import retrain
+    from srlar_jax.sac import make_sac
+
+    cfg = _tiny("srlar")
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
+                                                               return_range=return_range))
+    env = envs.make(cfg.env, "train", cfg.episode_length)
+    sac = make_sac(env.observation_size, env.action_size, cfg.sac)
+    saved = retrain.AnchorSet(jnp.zeros((3, env.observation_size)),
+                              jnp.zeros((3, env.action_size)), jnp.asarray([-1.0, 2.0, 5.0]))
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(sac.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    labels = jnp.asarray([[-40.0, 3.0], [0.0, 9.0]])  # a chunk of 2 steps x 2 envs
+    zeros = jnp.zeros((2, 2))
+    trs = Transition(obs=jnp.zeros((2, 2, 1)), action=jnp.zeros((2, 2, 1)), reward=zeros,
+                     next_obs=jnp.zeros((2, 2, 1)), termination=zeros, truncation=zeros,
+                     ood=zeros, return_to_go=labels, uncertainty=zeros, obs_ood=zeros)
+    rng = retrainer.observe_returns(rstate, trs).return_range
+    want = (-40.0, 9.0) if return_range == "running" else (-1.0, 5.0)
+    assert (float(rng.r_min), float(rng.r_max)) == want
 
 
 @pytest.mark.parametrize("label_critic", ["pretrained", "current"])
