@@ -137,16 +137,21 @@ def test_a_saved_anchor_set_replaces_the_rollout():
     assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())
 
 
-@pytest.mark.parametrize("return_range", ["running", "anchor_set"])
-def test_return_range_follows_the_labels_or_stays_at_the_anchor_sets(return_range):
-    from srlar_jax import retrain
+def _srlar_parts(**retrain_fields):
+    """The tiny srlar config with `retrain_fields` changed, its normal env and its SAC."""
     from srlar_jax.sac import make_sac
 
     cfg = _tiny("srlar")
-    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
-                                                               return_range=return_range))
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain, **retrain_fields))
     env = envs.make(cfg.env, "train", cfg.episode_length)
-    sac = make_sac(env.observation_size, env.action_size, cfg.sac)
+    return cfg, env, make_sac(env.observation_size, env.action_size, cfg.sac)
+
+
+@pytest.mark.parametrize("return_range", ["running", "anchor_set"])
+def test_return_range_follows_the_labels_or_stays_at_the_anchor_sets(return_range):
+    from srlar_jax import retrain
+
+    cfg, env, sac = _srlar_parts(return_range=return_range)
     saved = retrain.AnchorSet(jnp.zeros((3, env.observation_size)),
                               jnp.zeros((3, env.action_size)), jnp.asarray([-1.0, 2.0, 5.0]))
     retrainer = retrain.make_retrainer(cfg, env, sac, saved)
@@ -167,13 +172,8 @@ def test_return_labels_bootstrap_with_the_chosen_critic(label_critic):
     # the live networks are; "current": the live ones. Reference: returns_to_go (tested
     # against a Python loop in test_abstraction) with V computed by hand.
     from srlar_jax import abstraction, retrain
-    from srlar_jax.sac import make_sac
 
-    cfg = _tiny("srlar")
-    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
-                                                               label_critic=label_critic))
-    env = envs.make(cfg.env, "train", cfg.episode_length)
-    sac = make_sac(env.observation_size, env.action_size, cfg.sac)
+    cfg, env, sac = _srlar_parts(label_critic=label_critic)
     pre, live = sac.init(jax.random.PRNGKey(0)), sac.init(jax.random.PRNGKey(1))
     k = jax.random.split(jax.random.PRNGKey(2), 8)
     obs_size = env.observation_size
