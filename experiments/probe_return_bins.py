@@ -42,9 +42,8 @@ def main():
     args = p.parse_args()
 
     base = config_lib.preset(args.env, "full", "recover")
-    cfg = config_lib.preset(
-        args.env, "full", "recover", num_seeds=1, num_envs=args.num_envs,
-        min_replay_size=args.min_replay_size,
+    cfg = dataclasses.replace(
+        base, num_seeds=1, num_envs=args.num_envs, min_replay_size=args.min_replay_size,
         total_env_steps=args.min_replay_size + 4 * args.num_envs * base.unroll_length,
         retrain=dataclasses.replace(base.retrain, label_critic=args.label_critic,
                                     return_range=args.return_range))
@@ -75,7 +74,7 @@ def main():
         pos = np.asarray(abstraction.is_positive(abstraction.bin_index(z, r_min, r_max, K), K, P))
         pos_a = np.asarray(abstraction.is_positive(abstraction.bin_index(za, r_min, r_max, K), K, P))
         return {"r_min": float(r_min), "r_max": float(r_max),
-                "positive_edge": float(r_min + (K - P) / K * (r_max - r_min)),
+                "positive_edge": float(abstraction.positive_edge(r_min, r_max, K, P)),
                 "flipped_rows_in_b_plus": float(pos[flipped].mean()),
                 "upright_rows_in_b_plus": float(pos[~flipped].mean()) if (~flipped).any() else None,
                 "anchor_rows_in_b_plus": float(pos_a.mean())}

@@ -78,6 +78,12 @@ def is_positive(bins, num_bins: int, num_positive_bins: int):
     return bins >= num_bins - num_positive_bins
 
 
+def positive_edge(r_min, r_max, num_bins: int, num_positive_bins: int):
+    """B+'s lower edge: the lowest return that `bin_index` puts in the top
+    `num_positive_bins` of `num_bins` bins over [r_min, r_max]."""
+    return r_min + (num_bins - num_positive_bins) / num_bins * (r_max - r_min)
+
+
 def pair_labels(bins1, bins2):
     """y = 1[b(s1, a1) != b(s2, a2)] as float."""
     return (bins1 != bins2).astype(jnp.float32)

@@ -193,7 +193,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                        # The running range the K bins split, and B+'s lower edge: one extreme
                        # label stretches the range and moves rows across that edge.
                        "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
-                       "retrain/positive_edge": rng.r_min + (K - P) / K * (rng.r_max - rng.r_min),
+                       "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
                        "encoder/loss": enc_loss, **enc_m}
         sac_state, sac_metrics = sac.update(sac_state, batch, key)
         return sac_state, rstate, {**sac_metrics, **metrics}

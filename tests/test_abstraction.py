@@ -53,6 +53,20 @@ def test_bins_and_labels_match_a_python_loop():
     assert np.all(abstraction.bin_index(jnp.asarray(z), empty.r_min, empty.r_max, K) == 0)
 
 
+def test_positive_edge_is_where_bin_index_starts_b_plus():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r_min = rng.uniform(-2000, 0)
+        r_max = r_min + rng.uniform(1, 2000)
+        K = int(rng.integers(2, 12))
+        P = int(rng.integers(1, K))
+        edge = float(abstraction.positive_edge(r_min, r_max, K, P))
+        eps = 1e-3 * (r_max - r_min)
+        z = jnp.asarray([edge - eps, edge + eps])
+        pos = np.asarray(abstraction.is_positive(abstraction.bin_index(z, r_min, r_max, K), K, P))
+        assert pos.tolist() == [False, True], (r_min, r_max, K, P, edge)
+
+
 def test_contrastive_loss_matches_a_python_loop():
     enc, disc = networks.Encoder(4, (8,)), networks.Discriminator((8,))
     k = jax.random.split(jax.random.PRNGKey(0), 4)
