@@ -31,6 +31,8 @@ trainer's KL counted these until session 6, because it weighted states by the bu
 flag, which is the next state's; it now uses `Transition.obs_ood`.
 
     python experiments/probe_kl_balance.py RUN_DIR [RUN_DIR ...] [--envs 128] [--out F.json]
+    python experiments/probe_kl_balance.py RUN_DIR/policies/chunk_00001 ...   # a snapshot
+                                                            # of a run with --policy-every
 """
 
 import argparse
@@ -69,16 +71,26 @@ def collect_states(env, num_envs: int, num_steps: int, hold: int, key):
     return jax.device_get(run())
 
 
-def load_run_state(run_dir: pathlib.Path, seed: int = 0):
-    """The SAC and seed `seed`'s whole SACState of a run's final checkpoint (RUN_DIR/policy)."""
+def policy_dirs(path: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
+    """(run directory, SAC-state directory) for a run directory (its final RUN_DIR/policy) or
+    for one of its snapshots, RUN_DIR/policies/chunk_NNNNN (`--policy-every`)."""
+    if path.parent.name == "policies":
+        return path.parent.parent, path
+    return path, path / "policy"
+
+
+def load_run_state(path: pathlib.Path, seed: int = 0):
+    """The SAC and seed `seed`'s whole SACState of a run's final checkpoint (RUN_DIR/policy) or
+    of a snapshot (RUN_DIR/policies/chunk_NNNNN)."""
+    run_dir, policy_dir = policy_dirs(path)
     cfg = json.loads((run_dir / "config.json").read_text())["config"]
     sac_config = evaluate.sac_config_from_dict(cfg.get("sac"))
     env = envs.make(cfg["env"], "train")
     sac = sac_lib.make_sac(env.observation_size, env.action_size, sac_config)
-    n = checkpoint.saved_shapes(run_dir / "policy")["num_updates"][0]
+    n = checkpoint.saved_shapes(policy_dir)["num_updates"][0]
     one = jax.eval_shape(sac.init, jax.random.PRNGKey(0))
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape, x.dtype), one)
-    state = checkpoint.restore_pytree(run_dir / "policy", target)
+    state = checkpoint.restore_pytree(policy_dir, target)
     return cfg, sac, jax.tree.map(lambda x: jnp.asarray(x[seed]), state)
 
 
@@ -133,7 +145,9 @@ def balance(sac, state, pre, obs, ood, key):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("runs", nargs="+", type=pathlib.Path, help="retraining run directories")
+    p.add_argument("runs", nargs="+", type=pathlib.Path,
+                   help="retraining run directories (their final policy) or snapshots of one, "
+                        "RUN_DIR/policies/chunk_NNNNN")
     p.add_argument("--envs", type=int, default=128)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--hold", type=int, default=5)
@@ -197,7 +211,9 @@ def main():
     print("| run | in-distribution states | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))
     for r in rows:
-        print(f"| {pathlib.Path(r['run']).name} | {r['states']} | "
+        run_dir, policy_dir = policy_dirs(pathlib.Path(r["run"]))
+        name = run_dir.name + ("" if policy_dir.name == "policy" else f" @ {policy_dir.name}")
+        print(f"| {name} | {r['states']} | "
               + " | ".join(f"{r[k]:.3g}" for k in keys) + " |")
     if a.out:
         checkpoint.write_json(a.out, dict(args={k: str(v) for k, v in vars(a).items()},

@@ -6,7 +6,8 @@
 
 The run directory holds `config.json`, `metrics.csv` (a row per chunk and seed),
 `checkpoints/` (orbax: the whole run state of the last chunks, buffer and env states included),
-`policy/` (the final SAC state of every seed) and `summary.json`. Each file is written whole or
+`policy/` (the final SAC state of every seed; with `--policy-every N` also `policies/chunk_NNNNN`
+every N chunks) and `summary.json`. Each file is written whole or
 not at all. `--resume DIR` continues a run that was stopped or killed from its last checkpoint
 and ends as the unbroken run would (same parameters and metrics).
 """
@@ -57,6 +58,11 @@ class Args:
     checkpoint_every: int = 1
     """Checkpoint the whole run state (replay buffer included: ~1 GB per seed for a full Ant
     run) every this many chunks, after the last one, and when the time limit stops the run."""
+    policy_every: int = 0
+    """Also keep the SAC state of every seed (networks, optimiser states, temperature: a few MB,
+    no buffer) after every this many chunks, as run_dir/policies/chunk_NNNNN, to probe how the
+    policy changed during the run (e.g. experiments/probe_kl_balance.py). 0: only the final
+    policy/."""
     resume: Optional[str] = None
     """Continue the run in this directory from its last checkpoint. The command's config must
     equal the run's config.json (the differing fields are named otherwise)."""
@@ -322,6 +328,9 @@ def _main(argv=None) -> int:
     # Everything that can refuse the run does so before the run directory is touched.
     if args.checkpoint_every < 1 or args.keep_checkpoints < 1:
         raise UsageError("--checkpoint-every and --keep-checkpoints must be >= 1")
+    if args.policy_every < 0:
+        raise UsageError(f"--policy-every must be >= 0 (0 keeps only the final policy/), got "
+                         f"{args.policy_every}")
     try:
         mesh = parallel.make_mesh(cfg) if cfg.devices > 1 else None
     except parallel.DeviceError as e:
@@ -424,6 +433,18 @@ def _main(argv=None) -> int:
             for old in committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
 
+    policies_dir = run_dir / "policies"
+    if args.policy_every and main_process:
+        policies_dir.mkdir(exist_ok=True)
+        for p in policies_dir.iterdir():  # a snapshot a kill left half-written (orbax's temp dir)
+            if not re.fullmatch(r"chunk_\d{5}", p.name):
+                shutil.rmtree(p, ignore_errors=True)
+
+    def save_policy_snapshot(chunks_done: int):
+        path = policies_dir / f"chunk_{chunks_done:05d}"
+        if not path.exists():
+            checkpoint.save_pytree(path, rs.sac)
+
     tb = None
     if main_process:  # TensorBoard events beside the CSV: seed means, x = env steps per seed
         from tensorboardX import SummaryWriter
@@ -479,6 +500,10 @@ def _main(argv=None) -> int:
                       f"{steps}); stopped. Last good checkpoint: "
                       f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
                 return 3
+            # The snapshot before the checkpoint: a run killed between the two redoes the chunk
+            # and finds its snapshot written (the same state: a resumed run equals the unbroken).
+            if args.policy_every and (c + 1) % args.policy_every == 0:
+                save_policy_snapshot(c + 1)
             if (c + 1) % args.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
                 save_checkpoint(c + 1)
             eta = np.mean(chunk_times[1:] or chunk_times) * (cfg.num_chunks - c - 1)

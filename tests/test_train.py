@@ -121,6 +121,10 @@ def test_cli_rejects_bad_input(tmp_path):
     r = _cli("--env", "hopper", "--size", "demo", "--compile-cache",
              str(tmp_path / "full" / "keep.txt" / "xla"), "--run-dir", str(tmp_path / "y"))
     assert r.returncode == 2 and "--compile-cache" in r.stderr and not (tmp_path / "y").exists()
+    r = _cli("--env", "hopper", "--size", "demo", "--policy-every", "-1", "--run-dir",
+             str(tmp_path / "z"))
+    assert r.returncode == 2 and "--policy-every must be >= 0" in r.stderr
+    assert not (tmp_path / "z").exists()
 
 
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
@@ -129,7 +133,7 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
              "--total-env-steps", "400",
              "--min-replay-size", "64", "--num-evals", "2", "--episode-length", "30",
              "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run),
-             "--compile-cache", str(tmp_path / "xla"))
+             "--policy-every", "1", "--compile-cache", str(tmp_path / "xla"))
     assert r.returncode == 0, r.stdout + r.stderr
     assert any((tmp_path / "xla").iterdir())  # the compiled programs, for the next run
     assert "size demo (chosen with --size)" in r.stdout
@@ -142,6 +146,19 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps_per_seed"] >= 400
     assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
+    # --policy-every 1: the SAC state after each chunk; the last one is the final policy/.
+    assert sorted(p.name for p in (run / "policies").iterdir()) == ["chunk_00001", "chunk_00002"]
+    assert checkpoint.saved_shapes(run / "policies" / "chunk_00001") == checkpoint.saved_shapes(
+        run / "policy")
+    cfg_obj = config_lib.preset("hopper", "demo", phase="train", num_envs=4, total_env_steps=400,
+                                min_replay_size=64, num_evals=2, episode_length=30,
+                                num_eval_envs=2, batch_size=32)
+    target = jax.eval_shape(train.make_trainer(cfg_obj).init, jax.random.PRNGKey(0)).sac
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1,) + x.shape, x.dtype), target)
+    first, last, final = (checkpoint.restore_pytree(d, target) for d in (
+        run / "policies" / "chunk_00001", run / "policies" / "chunk_00002", run / "policy"))
+    jax.tree.map(np.testing.assert_array_equal, last, final)
+    assert int(first.num_updates[0]) < int(final.num_updates[0])
     # The training phase leaves pi_pre's anchor set beside it (8 envs x 64 steps in the demo).
     assert "anchor set of pi_pre: 512 state-action pairs" in r.stdout
     assert checkpoint.saved_shapes(run / "pretrained" / "anchors")["obs"][0] == 512
@@ -184,7 +201,8 @@ def test_cli_stops_on_non_finite_values_and_keeps_the_last_good_checkpoint(tmp_p
 
 RESUME_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
               "--total-env-steps", "1200", "--min-replay-size", "64", "--num-evals", "6",
-              "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32"]
+              "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32",
+              "--policy-every", "2"]
 
 
 def _data_rows(path):
@@ -247,6 +265,13 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     sa, sb = (checkpoint.restore_pytree(d / "policy", target) for d in (unbroken, run))
     jax.tree.map(np.testing.assert_array_equal, sa, sb)
     assert cli.committed_checkpoints(run / "checkpoints")
+    # The policy snapshots too: all there, none half-written, each as in the unbroken run.
+    for d in (unbroken, run):
+        assert sorted(p.name for p in (d / "policies").iterdir()) == [
+            "chunk_00002", "chunk_00004", "chunk_00006"], d
+    for name in ("chunk_00002", "chunk_00004"):
+        sa, sb = (checkpoint.restore_pytree(d / "policies" / name, target) for d in (unbroken, run))
+        jax.tree.map(np.testing.assert_array_equal, sa, sb)
 
 
 def test_cli_resume_refuses_a_changed_config(tmp_path):
