@@ -12,9 +12,12 @@ buffer and return range:
   and it never rises again), which is how the B+ share of flipped rows can grow in a run.
 
 `--return-range anchor_set` bins over the anchor set's label range instead (fixed).
+`--label-ood-value critic` bootstraps the labels with the critic's value at OOD next states too
+(what the trainer did before session 8; the default is 0 there, `retrain.label_ood_value`).
 
     python experiments/probe_return_bins.py --out return-bins.json
     python experiments/probe_return_bins.py --return-range anchor_set --out return-bins-anchor.json
+    python experiments/probe_return_bins.py --label-ood-value critic --out return-bins-critic.json
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ def main():
     p.add_argument("--min-replay-size", type=int, default=262144)
     p.add_argument("--label-critic", default="pretrained", choices=("pretrained", "current"))
     p.add_argument("--return-range", default="running", choices=("running", "anchor_set"))
+    p.add_argument("--label-ood-value", default=config_lib.RetrainConfig.label_ood_value,
+                   choices=("zero", "critic"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--r-min", type=float, nargs="*", default=[-2000.0, -2500.0, -3000.0],
                    help="lower values of R_min to report the B+ shares for")
@@ -46,7 +51,8 @@ def main():
         base, num_seeds=1, num_envs=args.num_envs, min_replay_size=args.min_replay_size,
         total_env_steps=args.min_replay_size + 4 * args.num_envs * base.unroll_length,
         retrain=dataclasses.replace(base.retrain, label_critic=args.label_critic,
-                                    return_range=args.return_range))
+                                    return_range=args.return_range,
+                                    label_ood_value=args.label_ood_value))
     env = envs.make(cfg.env, "recover", cfg.episode_length)
     path = checkpoint.shipped_dir(cfg.env)
     nets, _ = checkpoint.load_pretrained_dir(path, cfg.env, env.observation_size,
@@ -81,6 +87,7 @@ def main():
 
     out = {"env": cfg.env, "num_envs": cfg.num_envs, "prefill_rows": n,
            "label_critic": cfg.retrain.label_critic,
+           "label_ood_value": cfg.retrain.label_ood_value,
            "return_range": cfg.retrain.return_range, "num_bins": K, "num_positive_bins": P,
            "device": str(jax.devices()[0].device_kind),
            "anchor_labels": quantiles(za), "flipped_labels": quantiles(z[flipped]),
@@ -89,7 +96,8 @@ def main():
            "lower_r_min": [shares(r, float(rng.r_max)) for r in args.r_min
                            if r < float(rng.r_min) and cfg.retrain.return_range == "running"]}
     print(f"{cfg.env}: {n} prefill rows ({(~flipped).mean():.2%} upright), labels by "
-          f"{cfg.retrain.label_critic} critic; {K} bins over the {cfg.retrain.return_range} "
+          f"{cfg.retrain.label_critic} critic (V at OOD next states: "
+          f"{cfg.retrain.label_ood_value}); {K} bins over the {cfg.retrain.return_range} "
           f"range, top {P} are B+")
     for name in ("anchor_labels", "flipped_labels", "upright_labels"):
         q = out[name]

@@ -115,6 +115,17 @@ class RetrainConfig:
     only: flipped states median -245, its anchor states 198 (shipped Ant,
     experiments/probe_retrain_inputs.py). DESIGN.md: "OOD samples land in B- because their
     reward is 0"."""
+    label_ood_value: Literal["zero", "critic"] = "zero"
+    """V(s') of the labels' bootstraps where s' is out of distribution (the buffer's `ood`
+    flag). "zero": 0, as in pi_pre's training phase, where an OOD state ends the episode, so
+    pi_pre's critic was never fitted there; and the paper's scoring pays 0 there. "critic":
+    the label critic's value, an extrapolation for pi_pre's (sessions 6-7 and run 7 used it).
+    With it, the shipped Ant's flipped prefill labels spread over -1770..76 and B+, over the
+    running range, held 7% of run 7's srlar batches in its first chunk and 64% in its last,
+    almost all flipped (B+'s edge stayed at -22), with r_aux paying 6 a step for staying
+    flipped. With "zero" a flipped-to-flipped step is labelled 0 and only the steps that turn
+    the Ant over take pi_pre's value (DESIGN.md: "OOD samples land in B- because their
+    reward is 0"). experiments/probe_return_bins.py measures both."""
     return_range: Literal["running", "anchor_set"] = "running"
     """[R_min, R_max] that the K bins split. "running": the running extremes of the anchor set
     and every replay label (DESIGN.md, Algorithm 1); one extreme label lowers R_min for good.
@@ -363,6 +374,8 @@ def validate(c: Config) -> None:
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
     _require(r.label_critic in ("pretrained", "current"), "retrain.label_critic",
              f"must be pretrained or current, got {r.label_critic!r}")
+    _require(r.label_ood_value in ("zero", "critic"), "retrain.label_ood_value",
+             f"must be zero or critic, got {r.label_ood_value!r}")
     _require(r.return_range in ("running", "anchor_set"), "retrain.return_range",
              f"must be running or anchor_set, got {r.return_range!r}")
     _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",

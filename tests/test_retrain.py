@@ -68,8 +68,11 @@ def test_each_method_runs_and_logs_the_recovery_metrics(runs, method):
         assert np.all(m["retrain/aux_reward"] >= 0)
         assert np.all(m["retrain/aux_reward"] <= r.max_aux_reward)
         # Every stored transition carries its return label; the range covers anchors and data.
+        # With retrain.label_ood_value "zero" (default) a chunk that stays out of distribution
+        # (reward 0, no bootstrap) is labelled 0; any in-distribution next state gives a label.
         z = rs.buffer.data.return_to_go[: int(rs.buffer.size)]
-        assert np.any(z != 0)
+        ood_next = rs.buffer.data.ood[: int(rs.buffer.size)] > 0
+        assert np.all(z == 0) if ood_next.all() else np.any(z != 0)
         rng = rs.retrain.return_range
         assert rng.r_min <= z.min() and z.max() <= rng.r_max
         # The logged range is a chunk mean of the running extremes, so it lies inside the
@@ -113,6 +116,7 @@ def test_recover_phase_needs_pi_pre():
                                          ("discriminator_hidden", ()), ("kl_where", "ood"),
                                          ("kl_start_update", -1), ("kl_start_update", 1.5),
                                          ("label_critic", "target"),
+                                         ("label_ood_value", "none"),
                                          ("return_range", "quantile")])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
@@ -205,6 +209,60 @@ def test_return_labels_bootstrap_with_the_chosen_critic(label_critic):
     v_other = jnp.min(sac.critic.apply(other.target_q_params, o,
                                        jnp.tanh(sac.actor.apply(other.policy_params, o)[0])), -1)
     assert float(jnp.max(jnp.abs(v_other - v))) > 1e-3  # the two choices differ here
+
+
+@pytest.mark.parametrize("label_ood_value", ["zero", "critic"])
+def test_labels_bootstrap_zero_or_the_critic_at_ood_next_states(label_ood_value):
+    # "zero": V(s') = 0 where the next state is OOD (pi_pre's critic was never fitted there: in
+    # its training phase such a state ended the episode); "critic": the critic's value anyway.
+    # Reference: a plain Python loop over the chunk, V computed by hand.
+    from srlar_jax import retrain
+
+    cfg, env, sac = _srlar_parts(label_ood_value=label_ood_value)
+    pre = sac.init(jax.random.PRNGKey(0))
+    k = jax.random.split(jax.random.PRNGKey(4), 6)
+    obs_size = env.observation_size
+    saved = retrain.AnchorSet(jnp.zeros((3, obs_size)), jnp.zeros((3, env.action_size)),
+                              jnp.asarray([-1.0, 2.0, 5.0]))
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(pre, jax.random.PRNGKey(3))
+    state = pre.replace(reference_policy_params=pre.policy_params,
+                        reference_normalizer=pre.normalizer)
+    T, n = 4, 6
+    ood = (jax.random.uniform(k[0], (T, n)) < 0.5).astype(jnp.float32)
+    trunc = (jax.random.uniform(k[1], (T, n)) < 0.3).astype(jnp.float32)
+    trs = Transition(jnp.zeros((T, n, obs_size)), jnp.zeros((T, n, env.action_size)),
+                     jax.random.normal(k[2], (T, n)), jax.random.normal(k[3], (T, n, obs_size)),
+                     jnp.zeros((T, n)), trunc, ood, jnp.zeros((T, n)), jnp.zeros((T, n)),
+                     jnp.zeros((T, n)))
+    got = np.asarray(retrainer.label_returns(state, rstate, trs).return_to_go)
+    o = sac.normalize(pre.normalizer, trs.next_obs)
+    v = np.asarray(jnp.min(sac.critic.apply(pre.target_q_params, o,
+                                            jnp.tanh(sac.actor.apply(pre.policy_params, o)[0])),
+                           axis=-1))
+    assert np.abs(v).max() > 1e-3  # the two choices differ wherever ood is set
+    r, g = np.asarray(trs.reward), cfg.sac.discount
+    want = np.zeros((T, n))
+    for e in range(n):
+        z_next = 0.0
+        for t in reversed(range(T)):
+            boot = 0.0 if (label_ood_value == "zero" and ood[t, e] > 0) else v[t, e]
+            nxt = boot if (t == T - 1 or trunc[t, e] > 0) else z_next
+            want[t, e] = z_next = r[t, e] + g * nxt
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    ends = (np.arange(T)[:, None] == T - 1) | (np.asarray(trunc) > 0)
+    assert (ends & (np.asarray(ood) > 0)).any()  # the data exercise a zeroed bootstrap
+
+
+def test_the_prefill_is_stored_with_its_labels():
+    # The trainer's init labels the prefill before storing it. The tiny hopper stays down, so
+    # with label_ood_value "zero" its labels may all be 0; with "critic" pi_pre's value gives
+    # every row a label, which shows the labels reach the buffer.
+    cfg, _, _ = _srlar_parts(label_ood_value="critic")
+    rs = jax.device_get(jax.jit(train.make_trainer(cfg, _pi_pre(cfg)).init)(jax.random.PRNGKey(0)))
+    n = int(rs.buffer.size)
+    assert n >= cfg.min_replay_size
+    assert np.all(rs.buffer.data.return_to_go[:n] != 0)
 
 
 def test_retraining_keeps_pi_pres_normaliser(runs):
