@@ -436,8 +436,9 @@ def _main(argv=None) -> int:
     policies_dir = run_dir / "policies"
     if args.policy_every and main_process:
         policies_dir.mkdir(exist_ok=True)
+        committed = set(committed_checkpoints(policies_dir))
         for p in policies_dir.iterdir():  # a snapshot a kill left half-written (orbax's temp dir)
-            if not re.fullmatch(r"chunk_\d{5}", p.name):
+            if p not in committed:
                 shutil.rmtree(p, ignore_errors=True)
 
     def save_policy_snapshot(chunks_done: int):

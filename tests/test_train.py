@@ -107,6 +107,12 @@ def _cli(*args, timeout=900):
                           text=True, timeout=timeout, env=env)
 
 
+def _saved_sac_target(cfg):
+    """The abstract SAC state of a one-seed run of `cfg`, as RUN_DIR/policy stores it."""
+    target = jax.eval_shape(train.make_trainer(cfg).init, jax.random.PRNGKey(0)).sac
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((1,) + x.shape, x.dtype), target)
+
+
 def test_cli_rejects_bad_input(tmp_path):
     r = _cli("--env", "humanoid")
     assert r.returncode == 2 and "known envs: ant, halfcheetah, hopper, walker2d" in r.stderr
@@ -153,8 +159,7 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     cfg_obj = config_lib.preset("hopper", "demo", phase="train", num_envs=4, total_env_steps=400,
                                 min_replay_size=64, num_evals=2, episode_length=30,
                                 num_eval_envs=2, batch_size=32)
-    target = jax.eval_shape(train.make_trainer(cfg_obj).init, jax.random.PRNGKey(0)).sac
-    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1,) + x.shape, x.dtype), target)
+    target = _saved_sac_target(cfg_obj)
     first, last, final = (checkpoint.restore_pytree(d, target) for d in (
         run / "policies" / "chunk_00001", run / "policies" / "chunk_00002", run / "policy"))
     jax.tree.map(np.testing.assert_array_equal, last, final)
@@ -260,8 +265,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     from srlar_jax import cli
     cfg = config_lib.preset("hopper", "demo", num_envs=4, total_env_steps=1200, min_replay_size=64,
                             num_evals=6, episode_length=30, num_eval_envs=2, batch_size=32)
-    target = jax.eval_shape(train.make_trainer(cfg).init, jax.random.PRNGKey(0)).sac
-    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1,) + x.shape, x.dtype), target)
+    target = _saved_sac_target(cfg)
     sa, sb = (checkpoint.restore_pytree(d / "policy", target) for d in (unbroken, run))
     jax.tree.map(np.testing.assert_array_equal, sa, sb)
     assert cli.committed_checkpoints(run / "checkpoints")
