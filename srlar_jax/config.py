@@ -72,7 +72,7 @@ class RetrainConfig:
     """pi_pre: "shipped" (the policy shipped for --env) or a run's pretrained/ directory."""
     kl_beta: float = 0.1
     """beta of Eq. 3 (srlar, kl_only)."""
-    kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
+    kl_where: Literal["in_distribution", "everywhere", "anchor_set"] = "in_distribution"
     """States whose KL to pi_pre enters the actor loss. The paper does not say. Default: the
     in-distribution states of the batch only, where pi_pre is the policy to keep. Out of
     distribution pi_pre extrapolates: the shipped Ant's, flipped, has saturated pre-tanh means
@@ -83,7 +83,13 @@ class RetrainConfig:
     counts as in distribution by its own OOD flag (`Transition.obs_ood`); up to session 6 the
     next state's flag was used, which put the last OOD step of every turn-over into the KL
     (per-state KL 1e3-3e4 nats there against 60-1600 in distribution,
-    experiments/probe_kl_balance.py)."""
+    experiments/probe_kl_balance.py). "anchor_set" (not in the paper): none of the batch's
+    states, but a fresh draw of batch_size states from pi_pre's anchor set each update, i.e.
+    pi_pre's own normal-env states, the task the KL keeps. In run 7 the KL runs' actions
+    matched pi_pre's on the last OOD step of a turn-over, where no KL acts but the states are
+    next to the just-returned ones where it does (mean action difference 0.35 against 0.91
+    without the KL), while elsewhere out of distribution they differed as much as plain
+    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over."""
     kl_start_update: int = 0
     """Gradient update of retraining from which the KL of Eq. 3 is on (before it, the actor
     loss is SAC's alone; the KL is still logged). 0: from the start, the paper's method. Not
@@ -368,8 +374,8 @@ def validate(c: Config) -> None:
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")
-    _require(r.kl_where in ("in_distribution", "everywhere"), "retrain.kl_where",
-             f"must be in_distribution or everywhere, got {r.kl_where!r}")
+    _require(r.kl_where in ("in_distribution", "everywhere", "anchor_set"), "retrain.kl_where",
+             f"must be in_distribution, everywhere or anchor_set, got {r.kl_where!r}")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
     _require(r.label_critic in ("pretrained", "current"), "retrain.label_critic",

@@ -199,7 +199,14 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                        "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
                        "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
                        "encoder/loss": enc_loss, **enc_m}
-        sac_state, sac_metrics = sac.update(sac_state, batch, key)
+        kl_states = None
+        if sac.config.kl_beta > 0 and sac.config.kl_where == "anchor_set":
+            # Eq. 3 over pi_pre's own normal-env states: batch_size rows of the anchor set.
+            k_kl, key = jax.random.split(key)
+            aset = rstate.anchor_set
+            kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
+                                                    aset.obs.shape[0])]
+        sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
     return Retrainer(init, label_returns, observe_returns, update, encoder, discriminator)

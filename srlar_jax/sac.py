@@ -58,9 +58,11 @@ class SACConfig:
     kl_beta: float = 0.0
     """beta of SRL-AR's Eq. 3: weight of KL(pi(.|s) || pi_pre(.|s)) in the actor loss, pi_pre
     being the frozen reference policy in the state; 0 switches the term off."""
-    kl_where: Literal["in_distribution", "everywhere"] = "in_distribution"
-    """Which batch states the KL term averages over: those with `obs_ood == 0` (the state
-    the policy acts in is in distribution), or all."""
+    kl_where: Literal["in_distribution", "everywhere", "anchor_set"] = "in_distribution"
+    """Which states the KL term averages over: the batch's with `obs_ood == 0` (the state the
+    policy acts in is in distribution), all of the batch's, or "anchor_set": the states passed
+    to `update` as `kl_states` (the trainer passes pi_pre's own normal-env states, a fresh draw
+    from its anchor set each update), none of the batch's."""
     kl_start_update: int = 0
     """The KL term enters the actor loss from this gradient update on (`num_updates >=
     kl_start_update`); before, its weight is 0 (the KL is still computed and logged). 0: from
@@ -152,8 +154,9 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
                    consolidation=None, kl_scale=1.0):
         """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
         kl_scale * beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std,
-        weight): pi_pre's distribution per state and the state's weight in the KL's mean
-        (`kl_scale` switches the term off by update count; the KL is logged either way); plus SeRO's
+        weight[, kl_obs]): pi_pre's distribution per state and the state's weight in the KL's
+        mean, over `obs` or, given, over the (normalised) states `kl_obs` (`kl_scale` switches
+        the term off by update count; the KL is logged either way); plus SeRO's
         E[(1 - u(s)) * -c_consol * log pi(a_orig|s)] when `consolidation` = (pre-tanh a_orig,
         1 - u(s))."""
         key, k_drop = split(key)
@@ -163,8 +166,11 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
         loss, aux = jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
         if reference is not None:
             floor = lambda ls: jnp.maximum(ls, config.kl_log_std_floor)
-            ref_mean, ref_log_std, weight = reference
-            kl_s = networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std))
+            ref_mean, ref_log_std, weight = reference[:3]
+            pi_mean, pi_log_std = mean, log_std
+            if len(reference) == 4:  # the KL's own states (kl_where="anchor_set")
+                pi_mean, pi_log_std = dist(policy_params, reference[3], None)
+            kl_s = networks.gaussian_kl(pi_mean, floor(pi_log_std), ref_mean, floor(ref_log_std))
             kl = jnp.sum(weight * kl_s) / jnp.maximum(jnp.sum(weight), 1.0)
             loss, aux = loss + kl_scale * config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
         if consolidation is not None:
@@ -211,8 +217,16 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         """The networks' input: obs normalised by `normalizer`, if the config says so."""
         return normalizer.normalize(obs) if config.normalize_observations else obs
 
-    def update(state: SACState, batch: Transition, key) -> tuple[SACState, dict]:
-        """One gradient step of critic, actor and temperature, then the target update."""
+    def update(state: SACState, batch: Transition, key, kl_states=None
+               ) -> tuple[SACState, dict]:
+        """One gradient step of critic, actor and temperature, then the target update.
+        `kl_states` (raw observations, (M, obs_size)): the states of the KL term when
+        `kl_where="anchor_set"`, required then and refused otherwise."""
+        if config.kl_beta > 0 and (config.kl_where == "anchor_set") != (kl_states is not None):
+            raise ValueError(
+                "kl_where='anchor_set' takes the KL's states from update(..., kl_states=...); "
+                + ("pass them" if kl_states is None else
+                   f"kl_where={config.kl_where!r} uses the batch's states: pass none"))
         k_q, k_pi, k_alpha = jax.random.split(key, 3)
         obs = normalize(state.normalizer, batch.obs)
         next_obs = normalize(state.normalizer, batch.next_obs)
@@ -231,10 +245,17 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         if config.kl_beta > 0:
             # The states the policy acts in: obs_ood (batch.ood is the next state's, which
             # would count the last OOD step of every turn-over and leave out every fall).
-            weight = (1.0 - batch.obs_ood if config.kl_where == "in_distribution"
-                      else jnp.ones_like(batch.obs_ood))
-            reference = jax.lax.stop_gradient(
-                (*actor.apply(state.reference_policy_params, ref_obs), weight))
+            if config.kl_where == "anchor_set":
+                kl_obs = normalize(state.normalizer, kl_states)
+                reference = (*jax.lax.stop_gradient(actor.apply(
+                    state.reference_policy_params,
+                    normalize(state.reference_normalizer, kl_states))),
+                    jnp.ones(kl_states.shape[0]), kl_obs)
+            else:
+                weight = (1.0 - batch.obs_ood if config.kl_where == "in_distribution"
+                          else jnp.ones_like(batch.obs_ood))
+                reference = jax.lax.stop_gradient(
+                    (*actor.apply(state.reference_policy_params, ref_obs), weight))
         consolidation = None
         if config.consolidation_coef > 0:
             # a_orig ~ the frozen original policy at s, its dropout active (as SeRO acts).

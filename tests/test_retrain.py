@@ -170,6 +170,35 @@ def test_return_range_follows_the_labels_or_stays_at_the_anchor_sets(return_rang
     assert (float(rng.r_min), float(rng.r_max)) == want
 
 
+def test_kl_over_the_anchor_set_takes_its_states_from_the_anchor_set():
+    # retrain.kl_where="anchor_set": the retraining step hands sac.update anchor-set states for
+    # the KL. With every anchor row one state s0, the logged KL is the per-state KL at s0
+    # (before the step), whatever the batch holds.
+    from srlar_jax import networks, retrain
+    from srlar_jax.sac import make_sac
+
+    cfg, env, _ = _srlar_parts(kl_where="anchor_set")
+    sac = make_sac(env.observation_size, env.action_size, dataclasses.replace(
+        cfg.sac, kl_beta=0.5, kl_where="anchor_set", normalize_observations=False))
+    s0 = jax.random.normal(jax.random.PRNGKey(5), (env.observation_size,))
+    saved = retrain.AnchorSet(jnp.tile(s0, (6, 1)), jnp.zeros((6, env.action_size)),
+                              jnp.linspace(-1.0, 1.0, 6))
+    state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(1)).policy_params)
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(state, jax.random.PRNGKey(2))
+    b, k = cfg.batch_size, jax.random.split(jax.random.PRNGKey(3), 3)
+    z = jnp.zeros(b)
+    batch = Transition(jax.random.normal(k[0], (b, env.observation_size)),
+                       jax.random.uniform(k[1], (b, env.action_size), minval=-1, maxval=1), z,
+                       jax.random.normal(k[2], (b, env.observation_size)), z, z, jnp.ones(b),
+                       z, z, z)
+    _, _, m = retrainer.update(state, rstate, batch, jax.random.PRNGKey(4))
+    want = networks.gaussian_kl(*sac.actor.apply(state.policy_params, s0[None]),
+                                *sac.actor.apply(state.reference_policy_params, s0[None]))
+    np.testing.assert_allclose(m["kl_to_pretrained"], float(want[0]), rtol=1e-5)
+
+
 @pytest.mark.parametrize("label_critic", ["pretrained", "current"])
 def test_return_labels_bootstrap_with_the_chosen_critic(label_critic):
     # "pretrained": V(s') of pi_pre's frozen target critic, action and normaliser, whatever

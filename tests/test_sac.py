@@ -219,3 +219,33 @@ def test_kl_term_averages_over_in_distribution_states_only_by_default():
             assert float(m["kl_to_pretrained"]) == 0.0
         else:
             np.testing.assert_allclose(m["kl_to_pretrained"], per_state.mean(), rtol=1e-5)
+
+
+def test_kl_term_over_given_states_with_kl_where_anchor_set():
+    # kl_where="anchor_set": the KL is the mean over the states passed as kl_states (NumPy
+    # closed form of the diagonal-Gaussian KL), whatever the batch's states and OOD flags;
+    # the update refuses a missing kl_states, and kl_states for a batch-state KL.
+    import pytest
+
+    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
+                kl_beta=1.0)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
+    kl_states = 3.0 + jax.random.normal(jax.random.PRNGKey(4), (8, 2))  # far from the batch's
+    z = jnp.zeros(32)
+    batch = Transition(obs, jnp.zeros((32, 1)), z, obs, z, z, z, z, z, jnp.ones(32))
+    sac = make_sac(2, 1, SACConfig(kl_where="anchor_set", **base))
+    state = sac.init(jax.random.PRNGKey(0))
+    ref = sac.init(jax.random.PRNGKey(1)).policy_params
+    state = state.replace(reference_policy_params=ref)
+    m_p, ls_p = (np.asarray(v, np.float64) for v in sac.actor.apply(state.policy_params, kl_states))
+    m_q, ls_q = (np.asarray(v, np.float64) for v in sac.actor.apply(ref, kl_states))
+    per_state = np.sum(ls_q - ls_p + (np.exp(2 * ls_p) + (m_p - m_q) ** 2)
+                       / (2 * np.exp(2 * ls_q)) - 0.5, axis=-1)
+    _, m = sac.update(state, batch, jax.random.PRNGKey(3), kl_states)
+    np.testing.assert_allclose(m["kl_to_pretrained"], per_state.mean(), rtol=1e-5)
+    assert per_state.mean() > 1e-3  # two different random policies: the check has content
+    with pytest.raises(ValueError, match="kl_states"):
+        sac.update(state, batch, jax.random.PRNGKey(3))
+    batch_kl = make_sac(2, 1, SACConfig(**base))
+    with pytest.raises(ValueError, match="pass none"):
+        batch_kl.update(state, batch, jax.random.PRNGKey(3), kl_states)
