@@ -16,6 +16,9 @@ retraining buffer:
   parameter, so where beta |grad KL| is much larger than |grad SAC| the SAC term's share of
   each step is small.
 
+- on the OOD half of the batch, where the KL does not act: the same mean action difference
+  and both log-stds (does the KL, through the shared network, hold pi near pi_pre there too?);
+
 - the part of the mean term from dimensions where both mean actions sit at the same end of
   tanh's range (|tanh(mu)| > 0.95 for both, same sign), and the mean |tanh(mu) - tanh(mu_pre)|:
   how much of the KL is pre-tanh distance that changes the actions little.
@@ -131,6 +134,9 @@ def balance(sac, state, pre, obs, ood, key):
         jnp.where(saturated, 0.5 * ((mean - ref_mean) * jnp.exp(-ls_q)) ** 2, 0.0), -1)
     w = weight / jnp.maximum(weight.sum(), 1.0)
     in_mean = lambda v: jnp.sum(w * v)  # noqa: E731
+    # The OOD half of the batch, where the KL does not act: does pi stay near pi_pre there too?
+    w_ood = (1.0 - weight) / jnp.maximum((1.0 - weight).sum(), 1.0)
+    ood_mean = lambda v: jnp.sum(w_ood * v)  # noqa: E731
     return dict(
         kl=in_mean(total), kl_variance_part=in_mean(var_part), kl_mean_part=in_mean(mean_part),
         kl_mean_part_saturated_dims=in_mean(mean_part_saturated),
@@ -139,6 +145,8 @@ def balance(sac, state, pre, obs, ood, key):
         abs_pre_tanh_mean_pi_pre=in_mean(jnp.mean(jnp.abs(ref_mean), -1)),
         log_std_pi=in_mean(log_std.mean(-1)), log_std_pi_pre=in_mean(ref_log_std.mean(-1)),
         pi_pre_share_below_floor=in_mean(jnp.mean(ref_log_std < sac.config.kl_log_std_floor, -1)),
+        ood_mean_action_difference=ood_mean(jnp.mean(jnp.abs(a - a_pre), -1)),
+        ood_log_std_pi=ood_mean(log_std.mean(-1)), ood_log_std_pi_pre=ood_mean(ref_log_std.mean(-1)),
         grad_norm_sac=norm(g_sac), grad_norm_kl=norm(g_kl),
         alpha=alpha, kl_value_check=kl_term(state.policy_params))
 
@@ -206,7 +214,8 @@ def main():
                     beta * r["grad_norm_kl"] / r["grad_norm_sac"])
             rows.append(r)
     keys = ["kl", "kl_mean_part", "kl_mean_part_saturated_dims", "kl_variance_part",
-            "mean_action_difference", "log_std_pi", "log_std_pi_pre", "grad_norm_sac",
+            "mean_action_difference", "log_std_pi", "log_std_pi_pre",
+            "ood_mean_action_difference", "ood_log_std_pi", "grad_norm_sac",
             "grad_norm_kl"] + [f"beta_{b:g}_kl_grad_over_sac_grad" for b in a.betas]
     print("| run | in-distribution states | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))
