@@ -19,6 +19,10 @@ retraining buffer:
 - on the OOD half of the batch, where the KL does not act: the same mean action difference
   and both log-stds (does the KL, through the shared network, hold pi near pi_pre there too?);
 
+- SAC's entropy cost: log pi(a|s) of one sampled action per state on both halves, and
+  alpha (log pi on the KL's states - log pi on the OOD ones), the reward a step by which the
+  soft value favours the OOD states (the KL holds pi as narrow as pi_pre in distribution);
+
 - the part of the mean term from dimensions where both mean actions sit at the same end of
   tanh's range (|tanh(mu)| > 0.95 for both, same sign), and the mean |tanh(mu) - tanh(mu_pre)|:
   how much of the KL is pre-tanh distance that changes the actions little.
@@ -132,6 +136,9 @@ def balance(sac, state, pre, obs, ood, key):
     saturated = (jnp.abs(a) > SATURATED) & (jnp.abs(a_pre) > SATURATED) & (a * a_pre > 0)
     mean_part_saturated = jnp.sum(
         jnp.where(saturated, 0.5 * ((mean - ref_mean) * jnp.exp(-ls_q)) ** 2, 0.0), -1)
+    # SAC's soft value pays -alpha log pi(a|s) a step: where pi is narrow (log pi high) a state
+    # is worth less. One sampled action per state.
+    _, logp = networks.sample_tanh_gaussian(jax.random.fold_in(key, 1), mean, log_std)
     w = weight / jnp.maximum(weight.sum(), 1.0)
     in_mean = lambda v: jnp.sum(w * v)  # noqa: E731
     # The OOD half of the batch, where the KL does not act: does pi stay near pi_pre there too?
@@ -147,6 +154,8 @@ def balance(sac, state, pre, obs, ood, key):
         pi_pre_share_below_floor=in_mean(jnp.mean(ref_log_std < sac.config.kl_log_std_floor, -1)),
         ood_mean_action_difference=ood_mean(jnp.mean(jnp.abs(a - a_pre), -1)),
         ood_log_std_pi=ood_mean(log_std.mean(-1)), ood_log_std_pi_pre=ood_mean(ref_log_std.mean(-1)),
+        log_prob_pi=in_mean(logp), ood_log_prob_pi=ood_mean(logp),
+        entropy_cost_gap=alpha * (in_mean(logp) - ood_mean(logp)),
         grad_norm_sac=norm(g_sac), grad_norm_kl=norm(g_kl),
         alpha=alpha, kl_value_check=kl_term(state.policy_params))
 
@@ -215,7 +224,8 @@ def main():
             rows.append(r)
     keys = ["kl", "kl_mean_part", "kl_mean_part_saturated_dims", "kl_variance_part",
             "mean_action_difference", "log_std_pi", "log_std_pi_pre",
-            "ood_mean_action_difference", "ood_log_std_pi", "grad_norm_sac",
+            "ood_mean_action_difference", "ood_log_std_pi", "log_prob_pi", "ood_log_prob_pi",
+            "alpha", "entropy_cost_gap", "grad_norm_sac",
             "grad_norm_kl"] + [f"beta_{b:g}_kl_grad_over_sac_grad" for b in a.betas]
     print("| run | in-distribution states | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))

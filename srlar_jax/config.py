@@ -89,7 +89,10 @@ class RetrainConfig:
     matched pi_pre's on the last OOD step of a turn-over, where no KL acts but the states are
     next to the just-returned ones where it does (mean action difference 0.35 against 0.91
     without the KL), while elsewhere out of distribution they differed as much as plain
-    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over."""
+    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over. Run 8
+    (kl_only, one seed): normal-env actions stayed at pi_pre's (difference 0.06), the
+    turn-over states were left free (0.99), and 14% of training episodes returned, against 1%
+    with the batch's states and 42-61% without a KL."""
     kl_start_update: int = 0
     """Gradient update of retraining from which the KL of Eq. 3 is on (before it, the actor
     loss is SAC's alone; the KL is still logged). 0: from the start, the paper's method. Not
@@ -97,7 +100,9 @@ class RetrainConfig:
     stayed flipped while SAC and aux_only learnt to turn the Ant over, by moving far from
     pi_pre; a later KL lets the turn-over be learnt first. One update per
     `grad_updates_per_iteration` per iteration: at 256 envs and 32 updates an iteration, 10,000
-    updates are about 80,000 env steps after the prefill."""
+    updates are about 80,000 env steps after the prefill. Run 8 (kl_only, KL from update
+    30,000, one seed): 57% and 80% of training episodes returned before the KL came on, 0-9%
+    after; the turn-over was learnt first and then lost."""
     reset_temperature: bool = False
     """Start retraining at alpha = sac.init_alpha instead of pi_pre's learnt temperature (the
     paper does not say; SeRO always resets it). The shipped Ant pi_pre's alpha is about 0.05
