@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Retrain one task from its shipped pi_pre with several methods, one after another on one GPU
 # (never side by side: time-slicing one card distorts every run's throughput), on the same
-# seeds. Each run's directory (checkpoints left out) is packed into $OUT/<env>-<method>.tar.gz.
+# seeds. Each run's directory (checkpoints left out) is packed into $OUT/<env>-<method>.tar.gz,
+# and each snapshot kept by --policy-every into its own $OUT/<env>-<method>-chunk_NNNNN.tar.gz
+# (a device call returns files of at most 16 MiB, 8 of them: keep snapshots few).
 # The whole run state is checkpointed only at the end or when the time limit stops a run
 # (--checkpoint-every 1000): a full Ant state holds a ~1 GB replay buffer per seed.
 #
@@ -23,5 +25,11 @@ for m in "${methods[@]}"; do
     --time-limit "$limit" --keep-checkpoints 1 --checkpoint-every 1000 --run-dir "$dir" --overwrite "$@" \
     2>&1 | grep -v -E "UserWarning|warnings.warn|Failed to import" | tee "$dir.log" || true
   cp "$dir.log" "$dir/" 2>/dev/null || true
-  tar -czf "$out/$name.tar.gz" --exclude=checkpoints -C runs "$name"
+  tar -czf "$out/$name.tar.gz" --exclude=checkpoints --exclude=policies --exclude=pretrained \
+    --exclude=tensorboard -C runs "$name"
+  for snap in "$dir"/policies/chunk_*; do
+    if [[ -d $snap ]]; then
+      tar -czf "$out/$name-$(basename "$snap").tar.gz" -C runs "$name/policies/$(basename "$snap")"
+    fi
+  done
 done
