@@ -89,7 +89,8 @@ class RetrainConfig:
     matched pi_pre's on the last OOD step of a turn-over, where no KL acts but the states are
     next to the just-returned ones where it does (mean action difference 0.35 against 0.91
     without the KL), while elsewhere out of distribution they differed as much as plain
-    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over. Run 8
+    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over. (That last
+    step turned out not to decide the turn-over: experiments/probe_turn_over_step.py.) Run 8
     (kl_only, one seed): normal-env actions stayed at pi_pre's (difference 0.06), the
     turn-over states were left free (0.99), and 14% of training episodes returned, against 1%
     with the batch's states and 42-61% without a KL."""
