@@ -23,7 +23,13 @@ final policy instead (sampled, as it acted in training), and `random` after the 
 `same`: that policy carries on. `pi_pre` after it is then the combination a KL to pi_pre in
 distribution aims at: the retrained policy's turn-over, then pi_pre's walk.
 
-    python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--out F.json]
+`--pi-pre DIR` takes pi_pre from a pretrained directory (params/ + pretrained.json) instead of
+the shipped Ant, loaded as every non-SeRO method loads it (a dropout actor with its dropout
+off), e.g. `srlar_jax/assets/pretrained/ant-sero`. The pre-return actions depend only on
+`--seed`, so runs that differ only in `--pi-pre` follow the same returns. `--behaviours`
+runs a subset.
+
+    python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--pi-pre DIR] [--behaviours pi_pre] [--out F.json]
 """
 
 import argparse
@@ -92,22 +98,28 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--before", default=None, metavar="RUN_DIR",
                    help="act with this retraining run's final policy until the first return")
+    p.add_argument("--pi-pre", default="shipped", metavar="DIR",
+                   help="pi_pre: 'shipped' (the shipped Ant) or a pretrained directory")
+    p.add_argument("--behaviours", nargs="+", choices=BEHAVIOURS, default=list(BEHAVIOURS))
     p.add_argument("--out", default=None, help="write the table as JSON here")
     a = p.parse_args()
     before = evaluate.load_run_policy(a.before) if a.before else None
     cfg = sac_lib.SACConfig()
     env = envs.make("ant", "recover")
-    nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
+    nets, _ = (checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
+               if a.pi_pre == "shipped" else checkpoint.load_pretrained_dir(
+                   a.pi_pre, "ant", env.observation_size, env.action_size, cfg))
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
     probes = make_probe(env, sac, nets, a.envs, a.steps, a.hold, before)
     key = jax.random.PRNGKey(a.seed)
     rows = []
     how = (f"{before.source}, sampled," if before else f"random actions held {a.hold} steps")
-    print(f"ant recover, {a.envs} envs x {a.steps} steps, {how} until the first return; then:")
+    print(f"ant recover, {a.envs} envs x {a.steps} steps, {how} until the first return; then "
+          f"(pi_pre: {a.pi_pre}):")
     print("| after the return | returned | OOD-zeroed return after it: mean | median | min | max "
           "| share > 0 | in-distribution steps (mean) | left the distribution again | control cost (mean) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for b, probe in probes.items():
+    for b, probe in ((b, probes[b]) for b in a.behaviours):
         r = jax.device_get(probe(key))
         m = r["returned"]
         n = int(m.sum())

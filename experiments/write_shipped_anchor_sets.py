@@ -4,6 +4,11 @@ retrain.anchor_steps, returns bootstrapped with its own target critic. New train
 write theirs themselves; this is for the policies shipped before they did.
 
     python experiments/write_shipped_anchor_sets.py [--envs ant hopper ...] [--overwrite]
+    python experiments/write_shipped_anchor_sets.py --envs ant --sero   # beside <env>-sero
+
+`--sero` writes it beside SeRO's shipped dropout actor (`<env>-sero`), rolled out with the
+dropout off, as the methods that use an anchor set (srlar, aux_only) load that policy with
+`--retrain.pretrained srlar_jax/assets/pretrained/<env>-sero`. SeRO itself uses none.
 """
 
 import argparse
@@ -18,18 +23,20 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=list(envs.TASKS))
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--sero", action="store_true", help="beside <env>-sero, SeRO's dropout actor")
     a = p.parse_args()
     for name in a.envs:
         cfg = config_lib.preset(name, "full", phase="recover")
         env = envs.make(name, "train", cfg.episode_length)
-        path = checkpoint.shipped_dir(name)
+        path = checkpoint.shipped_dir(name, "sero" if a.sero else "srlar")
         target = path / checkpoint.ANCHORS
         if target.exists():
             if not a.overwrite:
                 print(f"{name}: {target} exists; --overwrite replaces it")
                 continue
             shutil.rmtree(target)
-        nets, _ = checkpoint.load_pretrained(name, env.observation_size, env.action_size, cfg.sac)
+        nets, _ = checkpoint.load_pretrained_dir(path, name, env.observation_size,
+                                                 env.action_size, cfg.sac)
         n = cli.write_anchor_set(path, cfg, nets, jax.random.PRNGKey(0))
         rtg = checkpoint.load_anchor_set(path, env.observation_size, env.action_size).return_to_go
         print(f"{name}: {n} pairs, return-to-go in [{float(rtg.min()):.1f}, {float(rtg.max()):.1f}]"
