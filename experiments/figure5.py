@@ -45,7 +45,7 @@ def plot(groups: dict[tuple[str, str], Group], out: pathlib.Path) -> list[str]:
     if not tasks:
         raise res.RunDirError("no retraining (phase recover) run among the run directories")
     warnings = []
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.2 * len(tasks), 6.4), 3.6), squeeze=False)
     colors = {m: f"C{i}" for i, m in enumerate(METHODS)}
     for ax, task in zip(axes[0], tasks):
         for m in METHODS:
