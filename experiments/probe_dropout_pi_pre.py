@@ -13,7 +13,8 @@ It also reports SeRO's uncertainty u(s) (`srlar_jax.sero`, with the m_j saved in
 pretrained.json) on two kinds of states: the normal-env states of the dropout-off rollout,
 and recovery-env states (spawned flipped) under uniform random actions, `--episodes` envs
 for `--u-steps` steps each. SeRO's aux reward is -u(s') out of distribution, and its
-consolidation weight is 1 - u, so u should be high where the agent is OOD.
+consolidation weight is 1 - u, so u should be high where the agent is OOD. And, per hidden
+unit, the largest variance over each kind of state divided by m_j (1: such a state set m_j).
 CPU, ~4 min for 16 episodes. Prints the figures; `--out` writes them as JSON.
 """
 
@@ -41,8 +42,7 @@ def _stats(x) -> dict:
 def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, seed: int) -> dict:
     """u(s) on pi_pre's normal-env states (dropout off, deterministic) and on flipped states
     under uniform random actions."""
-    sero = sero_lib.make_sero(SeroConfig(), pol.sac)
-    st = sero.init(variance_max)
+    st = sero_lib.make_sero(SeroConfig(), pol.sac).init(variance_max)
     normal, flipped = envs.make(pol.env_name, "train"), envs.make(pol.env_name, "recover")
     plain = make_sac(normal.observation_size, normal.action_size,
                      dataclasses.replace(pol.sac.config, actor_dropout=0.0))
@@ -64,16 +64,26 @@ def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, se
             jax.random.split(k1, episodes)), None, length=u_steps)
         _, (obs_f, ood_f) = jax.lax.scan(tumble, jax.vmap(flipped.reset)(
             jax.random.split(k2, episodes)), jax.random.split(k3, u_steps))
-        u = lambda o, k: sero.uncertainty(st, pol.policy_params, pol.normalizer,
-                                          o.reshape(-1, o.shape[-1]), k)
-        kn, kf = jax.random.split(jax.random.fold_in(key, 1))
-        return u(obs_n, kn), ood_n.ravel(), u(obs_f, kf), ood_f.ravel()
+        def var_u(o, k):  # what sero.uncertainty computes, with the variances kept
+            o = pol.sac.normalize(pol.normalizer, o.reshape(-1, o.shape[-1]))
+            var = sero_lib.feature_variance(pol.sac.actor, pol.policy_params, o, k,
+                                            SeroConfig().num_passes)
+            return var, sero_lib.uncertainty(var, st.variance_max)
 
-    u_n, ood_n, u_f, ood_f = jax.device_get(states(jax.random.PRNGKey(seed)))
+        kn, kf = jax.random.split(jax.random.fold_in(key, 1))
+        return var_u(obs_n, kn), ood_n.ravel(), var_u(obs_f, kf), ood_f.ravel()
+
+    (var_n, u_n), ood_n, (var_f, u_f), ood_f = jax.device_get(states(jax.random.PRNGKey(seed)))
+    vm = np.asarray(st.variance_max)
+    # Each unit's largest variance over these states, over its m_j: 1 where a state here set
+    # m_j, far below 1 where m_j came from states (and parameters) of earlier training.
+    peak = lambda var: _stats(var.max(axis=0) / vm)
     return {"normal_env_in_distribution": _stats(u_n[ood_n == 0]),
             "recovery_env_random_actions_ood": _stats(u_f[ood_f > 0]),
             "recovery_env_random_actions_in_distribution":
-                _stats(u_f[ood_f == 0]) if (ood_f == 0).any() else None}
+                _stats(u_f[ood_f == 0]) if (ood_f == 0).any() else None,
+            "per_unit_peak_variance_over_m_j": {"normal_env": peak(var_n[ood_n == 0]),
+                                                "recovery_env_ood": peak(var_f[ood_f > 0])}}
 
 
 def main(argv=None) -> None:
