@@ -189,12 +189,21 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             one, (env_state, episodes, held), keys)
         return env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held
 
-    def store(sac_state, rstate, sstate, buf, trs, key):
+    def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
         """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
-        method needs them), updates the normaliser and inserts the chunk into the buffer."""
+        method needs them), updates the normaliser and inserts the chunk into the buffer.
+
+        SeRO's training phase records its variance map m_j from the first training iteration
+        on, not in the `prefill`: there the actions are random, the networks fresh, and the
+        normaliser unsettled (after the first batch of near-identical reset observations
+        some input stds are ~1e-6, so the next inputs are huge). On a CPU Ant run every m_j
+        was set in the prefill and never raised after it (median 151); the shipped SeRO Ant,
+        trained before this rule, has a median m_j of 321, while its own states reach at most
+        0.07 of m_j, which held u(s) near 0.05 out of distribution
+        (experiments/results/2026-12-13-retrain/README.md, run 9)."""
         if use_sero and recover:
             trs = sero.label(sstate, sac_state, trs, key)
-        elif use_sero:
+        elif use_sero and not prefill:
             sstate = sero.observe(sstate, sac_state, trs.obs, key)
         if label_returns:
             trs = retrainer.label_returns(sac_state, rstate, trs)
@@ -235,7 +244,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             k_col, k_store = jax.random.split(k)
             env_state, episodes, trs, _, held = collect(sac_state, env_state, episodes, start,
                                                         k_col, random_actions=True, held=held)
-            sac_state, rstate, sstate, buf = store(sac_state, rstate, sstate, buf, trs, k_store)
+            sac_state, rstate, sstate, buf = store(sac_state, rstate, sstate, buf, trs, k_store,
+                                                   prefill=True)
             return (sac_state, rstate, sstate, buf, env_state, episodes, held), None
 
         carry = (sac_state, rstate, sstate, buf, start, EpisodeStats.zeros(n_envs),

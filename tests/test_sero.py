@@ -131,6 +131,10 @@ def test_training_phase_records_the_variance_map_and_retraining_needs_it():
         buffer_size=256, min_replay_size=32, num_evals=1, num_eval_envs=2,
         sac=SACConfig(policy_hidden=(16, 16), critic_hidden=(16,)),
         retrain=config_lib.RetrainConfig(method="sero", sero=SeroConfig(num_passes=8)))
+    # The prefill (random actions, fresh networks, an unsettled normaliser) leaves m_j alone.
+    prefilled = jax.device_get(jax.jit(train.make_trainer(cfg).init)(jax.random.PRNGKey(0)))
+    np.testing.assert_array_equal(prefilled.sero.variance_max,
+                                  np.full(16, sero.VARIANCE_MAX_INIT, np.float32))
     rs, m = jax.device_get(jax.jit(train.make_train(cfg))(jax.random.PRNGKey(0)))
     vm = np.asarray(rs.sero.variance_max)
     assert vm.shape == (16,) and np.all(np.isfinite(vm))
