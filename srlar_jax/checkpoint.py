@@ -13,6 +13,7 @@ import json
 import os
 import pathlib
 import tempfile
+import warnings
 from typing import Any
 
 import jax
@@ -195,8 +196,19 @@ def shipped_dir(env_name: str, method: str = "srlar", root=PRETRAINED) -> pathli
     return pathlib.Path(root) / (f"{env_name}-sero" if method == "sero" else env_name)
 
 
+# How a pretrained.json's sero_variance_max was recorded (its "sero_variance_from"). Maps
+# without the field predate session 10, when the random-action prefill still entered m_j and
+# its unsettled observation normaliser set every entry (srlar_jax.sero).
+SERO_VARIANCE_FROM = "training_iterations"
+
+
+class StaleVarianceMapWarning(Warning):
+    """A SeRO variance map recorded under the old rule (the prefill included)."""
+
+
 def sero_variance_max(meta: dict, path, sac_config) -> list[float]:
-    """SeRO's frozen m_j from a pretrained.json, checked against the actor's last hidden width."""
+    """SeRO's frozen m_j from a pretrained.json, checked against the actor's last hidden width.
+    Warns (`StaleVarianceMapWarning`) for a map recorded under the old rule."""
     vm = meta.get("sero_variance_max")
     width = sac_config.policy_hidden[-1]
     if vm is None:
@@ -207,6 +219,13 @@ def sero_variance_max(meta: dict, path, sac_config) -> list[float]:
     if len(vm) != width:
         raise CheckpointError(f"{path}: sero_variance_max has {len(vm)} entries, the actor's "
                               f"last hidden layer {width}")
+    if meta.get("sero_variance_from") != SERO_VARIANCE_FROM:
+        warnings.warn(
+            f"{path}: its SeRO variance map was recorded with the random-action prefill "
+            "included, whose unsettled normaliser inflates it (u(s) stays near 0.05 out of "
+            "distribution); train the dropout actor again with `--phase train "
+            "--retrain.method sero` for a map recorded from the training iterations",
+            StaleVarianceMapWarning, stacklevel=2)
     return vm
 
 

@@ -534,7 +534,8 @@ def _main(argv=None) -> int:
     final_sac, final_sero = parallel.to_host((rs.sac, rs.sero))
     checkpoint.save_pytree(run_dir / "policy", final_sac)
     best = int(np.argmax(last["eval/return"]))
-    sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(final_sero.variance_max[best])]}
+    sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(final_sero.variance_max[best])],
+                  "sero_variance_from": checkpoint.SERO_VARIANCE_FROM}
                  if final_sero is not None else {})
     export_pretrained(run_dir / "pretrained", final_sac, best, {
         "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,

@@ -2,6 +2,8 @@
 the consolidation term against a hand-computed weighted NLL, and its training phase."""
 
 import dataclasses
+import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -142,3 +144,18 @@ def test_training_phase_records_the_variance_map_and_retraining_needs_it():
     with pytest.raises(ValueError, match="sero_variance_max"):
         train.make_trainer(dataclasses.replace(cfg, phase="recover"),
                            checkpoint.pretrained_networks(rs.sac))
+
+
+def test_a_variance_map_recorded_with_the_prefill_is_flagged_as_stale():
+    cfg = SACConfig(policy_hidden=(4, 4))
+    meta = {"sero_variance_max": [1.0, 2.0, 3.0, 4.0]}
+    with pytest.warns(checkpoint.StaleVarianceMapWarning, match="prefill"):
+        assert checkpoint.sero_variance_max(meta, "old", cfg) == [1.0, 2.0, 3.0, 4.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
+        checkpoint.sero_variance_max({**meta, "sero_variance_from": checkpoint.SERO_VARIANCE_FROM},
+                                     "new", cfg)
+    # The shipped SeRO Ant predates the rule.
+    shipped = json.loads((checkpoint.shipped_dir("ant", "sero") / "pretrained.json").read_text())
+    with pytest.warns(checkpoint.StaleVarianceMapWarning):
+        checkpoint.sero_variance_max(shipped, "ant-sero", SACConfig())
