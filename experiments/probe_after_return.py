@@ -106,9 +106,9 @@ def main():
     before = evaluate.load_run_policy(a.before) if a.before else None
     cfg = sac_lib.SACConfig()
     env = envs.make("ant", "recover")
-    nets, _ = (checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
-               if a.pi_pre == "shipped" else checkpoint.load_pretrained_dir(
-                   a.pi_pre, "ant", env.observation_size, env.action_size, cfg))
+    pi_pre = checkpoint.shipped_dir("ant") if a.pi_pre == "shipped" else a.pi_pre
+    nets, _ = checkpoint.load_pretrained_dir(pi_pre, "ant", env.observation_size,
+                                             env.action_size, cfg)
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
     probes = make_probe(env, sac, nets, a.envs, a.steps, a.hold, before)
     key = jax.random.PRNGKey(a.seed)

@@ -26,6 +26,7 @@ import json
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from srlar_jax import envs, evaluate as ev, sero as sero_lib
@@ -42,7 +43,7 @@ def _stats(x) -> dict:
 def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, seed: int) -> dict:
     """u(s) on pi_pre's normal-env states (dropout off, deterministic) and on flipped states
     under uniform random actions."""
-    st = sero_lib.make_sero(SeroConfig(), pol.sac).init(variance_max)
+    vm = jnp.asarray(variance_max, jnp.float32)
     normal, flipped = envs.make(pol.env_name, "train"), envs.make(pol.env_name, "recover")
     plain = make_sac(normal.observation_size, normal.action_size,
                      dataclasses.replace(pol.sac.config, actor_dropout=0.0))
@@ -55,8 +56,7 @@ def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, se
             a = plain.policy(pol.policy_params, pol.normalizer, s.obs, None, deterministic=True)
             return jax.vmap(normal.step)(s, a), (s.obs, s.metrics["ood"])
 
-        def tumble(carry, k):
-            s = carry
+        def tumble(s, k):
             a = jax.random.uniform(k, (episodes, flipped.action_size), minval=-1.0, maxval=1.0)
             return jax.vmap(flipped.step)(s, a), (s.obs, s.metrics["ood"])
 
@@ -64,20 +64,20 @@ def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, se
             jax.random.split(k1, episodes)), None, length=u_steps)
         _, (obs_f, ood_f) = jax.lax.scan(tumble, jax.vmap(flipped.reset)(
             jax.random.split(k2, episodes)), jax.random.split(k3, u_steps))
+
         def var_u(o, k):  # what sero.uncertainty computes, with the variances kept
             o = pol.sac.normalize(pol.normalizer, o.reshape(-1, o.shape[-1]))
             var = sero_lib.feature_variance(pol.sac.actor, pol.policy_params, o, k,
                                             SeroConfig().num_passes)
-            return var, sero_lib.uncertainty(var, st.variance_max)
+            return var, sero_lib.uncertainty(var, vm)
 
         kn, kf = jax.random.split(jax.random.fold_in(key, 1))
         return var_u(obs_n, kn), ood_n.ravel(), var_u(obs_f, kf), ood_f.ravel()
 
     (var_n, u_n), ood_n, (var_f, u_f), ood_f = jax.device_get(states(jax.random.PRNGKey(seed)))
-    vm = np.asarray(st.variance_max)
     # Each unit's largest variance over these states, over its m_j: 1 where a state here set
     # m_j, far below 1 where m_j came from states (and parameters) of earlier training.
-    peak = lambda var: _stats(var.max(axis=0) / vm)
+    peak = lambda var: _stats(var.max(axis=0) / np.asarray(vm))
     return {"normal_env_in_distribution": _stats(u_n[ood_n == 0]),
             "recovery_env_random_actions_ood": _stats(u_f[ood_f > 0]),
             "recovery_env_random_actions_in_distribution":
