@@ -84,14 +84,17 @@ def make_return_labeller(config: Config, sac: SAC) -> Callable:
     time-major (T, n_envs) chunk: Z^pi by a reverse scan, cut at terminations, bootstrapped at
     truncations and the chunk's end with V(s') ~ min_i Q_target_i(s', tanh(mean pi(s'))) of
     the given policy, its normaliser and target critic; V(s') = 0 where s' is out of
-    distribution if `retrain.label_ood_value` is "zero"."""
+    distribution if `retrain.label_ood_value` is "zero". The critic learnt returns of
+    reward * sac.reward_scaling, so V is divided by that scale: a label is on the scale of the
+    env's reward, like the anchor set's returns and the bins over both."""
     gamma = config.sac.discount
     zero_ood = config.retrain.label_ood_value == "zero"
+    scale = config.sac.reward_scaling
 
     def label(policy_params, normalizer, target_q_params, trs: Transition) -> Transition:
         o = sac.normalize(normalizer, trs.next_obs)
         mean, _ = sac.actor.apply(policy_params, o)
-        v = jnp.min(sac.critic.apply(target_q_params, o, jnp.tanh(mean)), axis=-1)
+        v = jnp.min(sac.critic.apply(target_q_params, o, jnp.tanh(mean)), axis=-1) / scale
         if zero_ood:
             v = jnp.where(trs.ood > 0, 0.0, v)
         z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)

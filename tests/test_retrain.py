@@ -141,12 +141,13 @@ def test_a_saved_anchor_set_replaces_the_rollout():
     assert float(rstate.return_range.r_min) == float(saved.return_to_go.min())
 
 
-def _srlar_parts(**retrain_fields):
+def _srlar_parts(reward_scaling=1.0, **retrain_fields):
     """The tiny srlar config with `retrain_fields` changed, its normal env and its SAC."""
     from srlar_jax.sac import make_sac
 
     cfg = _tiny("srlar")
-    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain, **retrain_fields))
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain, **retrain_fields),
+                              sac=dataclasses.replace(cfg.sac, reward_scaling=reward_scaling))
     env = envs.make(cfg.env, "train", cfg.episode_length)
     return cfg, env, make_sac(env.observation_size, env.action_size, cfg.sac)
 
@@ -240,14 +241,17 @@ def test_return_labels_bootstrap_with_the_chosen_critic(label_critic):
     assert float(jnp.max(jnp.abs(v_other - v))) > 1e-3  # the two choices differ here
 
 
-@pytest.mark.parametrize("label_ood_value", ["zero", "critic"])
-def test_labels_bootstrap_zero_or_the_critic_at_ood_next_states(label_ood_value):
+@pytest.mark.parametrize("label_ood_value,reward_scaling",
+                         [("zero", 1.0), ("critic", 1.0), ("critic", 4.0)])
+def test_labels_bootstrap_zero_or_the_critic_at_ood_next_states(label_ood_value, reward_scaling):
     # "zero": V(s') = 0 where the next state is OOD (pi_pre's critic was never fitted there: in
     # its training phase such a state ended the episode); "critic": the critic's value anyway.
-    # Reference: a plain Python loop over the chunk, V computed by hand.
+    # The critic learnt returns of reward x sac.reward_scaling: its V is divided by that scale,
+    # so a label stays on the env's reward scale. Reference: a plain Python loop over the
+    # chunk, V computed by hand.
     from srlar_jax import retrain
 
-    cfg, env, sac = _srlar_parts(label_ood_value=label_ood_value)
+    cfg, env, sac = _srlar_parts(reward_scaling, label_ood_value=label_ood_value)
     pre = sac.init(jax.random.PRNGKey(0))
     k = jax.random.split(jax.random.PRNGKey(4), 6)
     obs_size = env.observation_size
@@ -268,7 +272,7 @@ def test_labels_bootstrap_zero_or_the_critic_at_ood_next_states(label_ood_value)
     o = sac.normalize(pre.normalizer, trs.next_obs)
     v = np.asarray(jnp.min(sac.critic.apply(pre.target_q_params, o,
                                             jnp.tanh(sac.actor.apply(pre.policy_params, o)[0])),
-                           axis=-1))
+                           axis=-1)) / reward_scaling
     assert np.abs(v).max() > 1e-3  # the two choices differ wherever ood is set
     r, g = np.asarray(trs.reward), cfg.sac.discount
     want = np.zeros((T, n))
