@@ -155,7 +155,9 @@ def test_a_variance_map_recorded_with_the_prefill_is_flagged_as_stale():
         warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
         checkpoint.sero_variance_max({**meta, "sero_variance_from": checkpoint.SERO_VARIANCE_FROM},
                                      "new", cfg)
-    # The shipped SeRO Ant predates the rule.
+    # The shipped SeRO Ant was trained again under the rule (session 11): it loads silently.
     shipped = json.loads((checkpoint.shipped_dir("ant", "sero") / "pretrained.json").read_text())
-    with pytest.warns(checkpoint.StaleVarianceMapWarning):
-        checkpoint.sero_variance_max(shipped, "ant-sero", SACConfig())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
+        vm = checkpoint.sero_variance_max(shipped, "ant-sero", SACConfig())
+    assert len(vm) == SACConfig().policy_hidden[-1] and min(vm) > 0
