@@ -98,11 +98,20 @@ def _pre_parse(argv):
     return known
 
 
-def _git_revision() -> str:
+def _git_revision(path: pathlib.Path | None = None) -> str:
+    """HEAD's short hash for the code in `path` (this package by default), with "-dirty" when
+    a tracked file there differs from HEAD: then the hash alone does not name the code that
+    ran (an uncommitted change, or a copy of a newer working tree over an older .git, as on
+    the device machine). "unknown" outside a git checkout."""
+    cwd = path or pathlib.Path(__file__).parent
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=pathlib.Path(__file__).parent, timeout=5
-                              ).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=cwd, timeout=5).stdout.strip()
+        if not head:
+            return "unknown"
+        diff = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "."], cwd=cwd,
+                              capture_output=True, timeout=10)
+        return head + ("-dirty" if diff.returncode == 1 else "")
     except Exception:
         return "unknown"
 

@@ -133,6 +133,29 @@ def test_cli_rejects_bad_input(tmp_path):
     assert not (tmp_path / "z").exists()
 
 
+def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
+    # A run records the code it ran as HEAD's hash, marked "-dirty" when a tracked file of the
+    # package differs from HEAD (on the device machine, a newer working tree is copied over an
+    # older .git: the bare hash named code that did not run).
+    from srlar_jax import cli
+
+    assert cli._git_revision(tmp_path) == "unknown"  # not a checkout
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "a.py").write_text("x = 1\n")
+    subprocess.run(git + ["init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(git + ["add", "."], cwd=tmp_path, check=True)
+    subprocess.run(git + ["commit", "-q", "-m", "c"], cwd=tmp_path, check=True)
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tmp_path, text=True,
+                          capture_output=True, check=True).stdout.strip()
+    assert cli._git_revision(pkg) == head
+    (tmp_path / "notes.md").write_text("outside the package: untracked\n")
+    assert cli._git_revision(pkg) == head
+    (pkg / "a.py").write_text("x = 2\n")
+    assert cli._git_revision(pkg) == head + "-dirty"
+
+
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     run = tmp_path / "run"
     r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
