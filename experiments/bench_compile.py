@@ -1,0 +1,98 @@
+"""How long each program of a run takes to compile: where the time to the first training step goes.
+
+    python3 experiments/bench_compile.py --out $OUT/compile.json            # one GPU, Ant, full
+    python experiments/bench_compile.py --env hopper --size demo --variants train_sac \
+        --out /tmp/compile.json                                             # CPU smoke test
+
+The CLI compiles two programs per run (`train.compiled_seed_functions`): init (network init,
+anchor set, the random-action prefill) and the chunk (`Trainer.run_chunk`: the chunk's
+iterations and one evaluation), the chunk in a thread beside init. So the first training
+step comes after the longer of (init's compile + init's run) and the chunk's compile. This
+script lowers and compiles, one after another in one process, for each variant (the
+training phase's plain SAC; retraining with srlar, from the shipped pi_pre as the CLI loads
+it), with the seeds axis vmapped as the CLI does:
+
+- init: `vmap(trainer.init)` (compile only; running it is the prefill);
+- chunk: `vmap(trainer.run_chunk)`, its state donated, as the CLI compiles it;
+- evaluate: `vmap(trainer.evaluate)` alone, the part of the chunk a separate evaluation
+  program would take out of the chunk's compile.
+
+Each figure is the median of --repeats fresh compiles (`jax.clear_caches()` between them; no
+persistent compilation cache), in seconds, written to --out with the device kind. "chunk
+minus evaluate" is an estimate of a chunk program without the evaluation (compile times are
+not exactly additive), not a measurement of one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import statistics
+import time
+
+import jax
+
+from srlar_jax import cli, config as config_lib, train
+
+VARIANTS = {"train_sac": ("train", "sac"), "srlar": ("recover", "srlar"),
+            "sac": ("recover", "sac"), "sero": ("recover", "sero")}
+
+
+def _compile_seconds(fn, args, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        jax.clear_caches()
+        t0 = time.perf_counter()
+        fn.lower(*args).compile()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_variant(name: str, args) -> dict:
+    phase, method = VARIANTS[name]
+    base = config_lib.preset(args.env, args.size, phase)
+    cfg = dataclasses.replace(base, num_seeds=args.seeds,
+                              retrain=dataclasses.replace(base.retrain, method=method))
+    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+               if phase == "recover" else None)
+    trainer = train.make_trainer(cfg, initial)
+    keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
+    v_init = jax.jit(jax.vmap(trainer.init))
+    rs = jax.eval_shape(v_init, keys)
+    out = {"variant": name, "phase": phase, "method": method, "num_envs": cfg.num_envs,
+           "num_seeds": cfg.num_seeds, "iterations_per_chunk": cfg.iterations_per_chunk,
+           "grad_updates_per_iteration": cfg.grad_updates_per_iteration}
+    out["init_s"] = _compile_seconds(v_init, (keys,), args.repeats)
+    out["chunk_s"] = _compile_seconds(jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0),
+                                      (rs,), args.repeats)
+    out["evaluate_s"] = _compile_seconds(jax.jit(jax.vmap(trainer.evaluate)), (rs.sac, keys),
+                                         args.repeats)
+    out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
+    print(f"{name:10s} init {out['init_s']:6.1f}s | chunk {out['chunk_s']:6.1f}s | "
+          f"evaluate alone {out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} "
+          f"of the chunk's)", flush=True)
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--variants", nargs="+", default=["train_sac", "srlar"], choices=VARIANTS)
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--out", default=None)
+    a = p.parse_args()
+    dev = jax.devices()[0]
+    print(f"compile times on {dev.device_kind} ({dev.platform}), {a.env} {a.size}", flush=True)
+    rows = [bench_variant(v, a) for v in a.variants]
+    result = {"device_kind": dev.device_kind, "platform": dev.platform, "env": a.env,
+              "size": a.size, "repeats": a.repeats, "rows": rows}
+    if a.out:
+        pathlib.Path(a.out).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
