@@ -4,23 +4,26 @@
     python experiments/bench_compile.py --env hopper --size demo --variants train_sac \
         --out /tmp/compile.json                                             # CPU smoke test
 
-The CLI compiles two programs per run (`train.compiled_seed_functions`): init (network init,
-anchor set, the random-action prefill) and the chunk (`Trainer.run_chunk`: the chunk's
-iterations and one evaluation), the chunk in a thread beside init. So the first training
-step comes after the longer of (init's compile + init's run) and the chunk's compile. This
-script lowers and compiles, one after another in one process, for each variant (the
-training phase's plain SAC; retraining with srlar, from the shipped pi_pre as the CLI loads
-it), with the seeds axis vmapped as the CLI does:
+The CLI compiles three programs per run: init (network init, anchor set, the random-action
+prefill; `train.compiled_seed_functions`) and the chunk in two parts
+(`train.compiled_chunk_parts`: the chunk's iterations, then its evaluation), the two parts in
+threads beside init. So the first training step comes after the longer of (init's compile +
+init's run) and the training part's compile; the evaluation's compile need only end before
+the first chunk does. Until session 12 the chunk was one program (`Trainer.run_chunk`, the
+iterations and the evaluation), and the first step waited on all of it. This script lowers
+and compiles, one after another in one process, for each variant (the training phase's plain
+SAC; retraining with srlar, from the shipped pi_pre as the CLI loads it), with the seeds axis
+vmapped as the CLI does:
 
 - init: `vmap(trainer.init)` (compile only; running it is the prefill);
-- chunk: `vmap(trainer.run_chunk)`, its state donated, as the CLI compiles it;
-- evaluate: `vmap(trainer.evaluate)` alone, the part of the chunk a separate evaluation
-  program would take out of the chunk's compile.
+- chunk: `vmap(trainer.run_chunk)`, its state donated: the one-program chunk;
+- train_chunk: `vmap(trainer.train_chunk)`, its state donated: the CLI's training part;
+- evaluate: `vmap(trainer.evaluate_chunk)`: the CLI's evaluation part.
 
 Each figure is the median of --repeats fresh compiles (`jax.clear_caches()` between them; no
-persistent compilation cache), in seconds, written to --out with the device kind. "chunk
-minus evaluate" is an estimate of a chunk program without the evaluation (compile times are
-not exactly additive), not a measurement of one.
+persistent compilation cache), in seconds, written to --out with the device kind.
+"chunk_minus_evaluate_s" (chunk - evaluate) was session 11's estimate of a chunk without the
+evaluation; "train_chunk_s" measures that program.
 """
 
 from __future__ import annotations
@@ -67,12 +70,14 @@ def bench_variant(name: str, args) -> dict:
     out["init_s"] = _compile_seconds(v_init, (keys,), args.repeats)
     out["chunk_s"] = _compile_seconds(jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0),
                                       (rs,), args.repeats)
-    out["evaluate_s"] = _compile_seconds(jax.jit(jax.vmap(trainer.evaluate)), (rs.sac, keys),
-                                         args.repeats)
+    train_chunk, evaluate = train.compiled_chunk_parts(trainer)
+    out["train_chunk_s"] = _compile_seconds(train_chunk, (rs,), args.repeats)
+    out["evaluate_s"] = _compile_seconds(evaluate, (rs.sac, keys), args.repeats)
     out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
     print(f"{name:10s} init {out['init_s']:6.1f}s | chunk {out['chunk_s']:6.1f}s | "
-          f"evaluate alone {out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} "
-          f"of the chunk's)", flush=True)
+          f"train_chunk {out['train_chunk_s']:6.1f}s ({out['train_chunk_s'] / out['chunk_s']:.2f}x) | "
+          f"evaluate {out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} of the "
+          f"chunk's)", flush=True)
     return out
 
 

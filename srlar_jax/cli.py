@@ -76,6 +76,12 @@ class Args:
     compile_cache: str = "~/.cache/srlar_jax/xla"
     """JAX's persistent compilation cache: a rerun of the same config on the same machine loads
     its compiled programs from here instead of compiling them again. "none" turns it off."""
+    split_evaluation: bool = False
+    """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
+    after the training program, beside the first chunk: the first training step comes sooner.
+    Off by default: on a 2-core CPU it brought the first step 5-12 s earlier but the end of
+    the last chunk 8-11 s later (the two programs take longer to compile than the one);
+    not yet measured on a GPU (experiments/results/2026-12-13-profile/README.md)."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
@@ -279,26 +285,34 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
 
 
 class _BackgroundCompile:
-    """`fn.lower(*abstract_args).compile()` in a daemon thread (XLA compiles without the GIL);
-    `result()` returns (compiled, seconds) or raises what the compile raised. A daemon thread,
-    so a run refused meanwhile (a bad checkpoint) exits at once instead of after the compile."""
+    """`fn.lower(*abstract_args).compile()` for each (fn, abstract_args) of `programs`, one
+    after another in a daemon thread (XLA compiles without the GIL); `result(i)` waits for
+    the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
+    not one per program: beside init's compile and the prefill, a third concurrent compile
+    slowed the first training step on a 2-core CPU (session 12). A daemon thread, so a run
+    refused meanwhile (a bad checkpoint) exits at once instead of after the compile."""
 
-    def __init__(self, fn, *abstract_args):
-        self._out = None
+    def __init__(self, *programs):
+        self._out = [None] * len(programs)
+        self._done = [threading.Event() for _ in programs]
+
         def work():
-            t = time.time()
-            try:
-                self._out = (fn.lower(*abstract_args).compile(), time.time() - t)
-            except BaseException as e:  # re-raised in the main thread by result()
-                self._out = e
-        self._thread = threading.Thread(target=work, name="compile-chunk", daemon=True)
+            for i, (fn, args) in enumerate(programs):
+                t = time.time()
+                try:
+                    self._out[i] = (fn.lower(*args).compile(), time.time() - t)
+                except BaseException as e:  # re-raised in the main thread by result()
+                    self._out[i] = e
+                self._done[i].set()
+
+        self._thread = threading.Thread(target=work, name="compile", daemon=True)
         self._thread.start()
 
-    def result(self):
-        self._thread.join()
-        if isinstance(self._out, BaseException):
-            raise self._out
-        return self._out
+    def result(self, i: int = 0):
+        self._done[i].wait()
+        if isinstance(self._out[i], BaseException):
+            raise self._out[i]
+        return self._out[i]
 
 
 def enable_compile_cache(path: str) -> None:
@@ -366,6 +380,7 @@ def _main(argv=None) -> int:
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
     main_process = jax.process_index() == 0  # writes the run directory
+    revision = _git_revision()  # once, at start-up: the code this process loaded
     if args.resume is not None:
         run_dir = pathlib.Path(args.resume)
         if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
@@ -377,7 +392,7 @@ def _main(argv=None) -> int:
             _prepare_run_dir(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
             "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
-            "init_from": args.init_from, "git_revision": _git_revision(),
+            "init_from": args.init_from, "git_revision": revision,
             "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
           + (f" / method {cfg.retrain.method}"
@@ -389,14 +404,19 @@ def _main(argv=None) -> int:
 
     trainer = train_lib.make_trainer(cfg, initial, mesh)
     init, chunk = train_lib.compiled_seed_functions(trainer)
+    if args.split_evaluation:
+        chunk, evaluate = train_lib.compiled_chunk_parts(trainer)
     keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
     done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()
     abstract = jax.eval_shape(init, keys)
     # The chunk program compiles in a thread (XLA releases the GIL) while init and the prefill
-    # run: the first training step comes after the longer of the two, not their sum.
-    compiling = _BackgroundCompile(chunk, abstract)
+    # run: the first training step comes after the longer of the two, not their sum. With
+    # --split-evaluation the evaluation's program compiles after it, beside the first chunk's
+    # training, and is waited for only when the first evaluation is due.
+    compiling = _BackgroundCompile((chunk, (abstract,)),
+                                   *([(evaluate, (abstract.sac, keys))] if args.split_evaluation else []))
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], abstract)
@@ -432,6 +452,7 @@ def _main(argv=None) -> int:
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
+    evaluate_compiled, t_eval_compile = None, None
     t_train = time.time()
     stopped_early = False
     resumed_csv = args.resume is not None and csv_path.exists() and csv_path.stat().st_size > 0
@@ -473,7 +494,13 @@ def _main(argv=None) -> int:
                       f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
                 break
             tc = time.time()
-            rs, m = chunk(rs)
+            if args.split_evaluation:
+                rs, m, k_eval = chunk(rs)
+                if evaluate_compiled is None:
+                    evaluate_compiled, t_eval_compile = compiling.result(1)
+                m.update(evaluate_compiled(rs.sac, k_eval))
+            else:
+                rs, m = chunk(rs)
             m = dict(parallel.to_host(m))
             if pretrained_return:
                 # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
@@ -548,7 +575,7 @@ def _main(argv=None) -> int:
                  if final_sero is not None else {})
     export_pretrained(run_dir / "pretrained", final_sac, best, {
         "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,
-        "device_kind": devices[0].device_kind, "git_revision": _git_revision(),
+        "device_kind": devices[0].device_kind, "git_revision": revision,
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
         "sac": dataclasses.asdict(cfg.sac), "method": cfg.retrain.method, **sero_meta})
@@ -564,11 +591,12 @@ def _main(argv=None) -> int:
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),
         "init_seconds": t_init, "compile_seconds": t_compile,
+        "evaluate_compile_seconds": t_eval_compile,
         "first_training_step_seconds": t_first, "compile_cache": args.compile_cache,
         "train_seconds": time.time() - t_train, "total_seconds": time.time() - t0,
         "steady_env_steps_per_second": cfg.env_steps_per_chunk * cfg.num_seeds / float(np.mean(steady)),
         "final": {k: [float(x) for x in np.atleast_1d(v)] for k, v in last.items()},
-        "git_revision": _git_revision(),
+        "git_revision": revision,
     }
     checkpoint.write_json(run_dir / "summary.json", summary)
     print(f"done in {_fmt_time(summary['total_seconds'])}: eval return "

@@ -84,6 +84,10 @@ class Trainer(NamedTuple):
     retrainer: retrain.Retrainer | None
     mesh: Mesh | None = None  # the device mesh the functions are laid out for
     stages: Stages | None = None
+    # run_chunk in two parts: (RunState) -> (RunState, training metrics, evaluation key) and
+    # (SACState, key) -> evaluation metrics; one seed each.
+    train_chunk: Callable[[RunState], tuple[RunState, dict, jax.Array]] | None = None
+    evaluate_chunk: Callable[[SACState, jax.Array], dict] | None = None
 
 
 def _all_finite(tree) -> jax.Array:
@@ -319,8 +323,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         return (rs, start), (jax.tree.map(jnp.mean, step_metrics), fin)
 
-    def run_chunk(rs: RunState) -> tuple[RunState, dict]:
-        """`iterations_per_chunk` iterations then one evaluation; returns flat scalar metrics."""
+    def train_chunk(rs: RunState) -> tuple[RunState, dict, jax.Array]:
+        """`run_chunk` without its evaluation: `iterations_per_chunk` iterations; returns the
+        new state, the training metrics and the key the chunk's evaluation draws from."""
         TRACE_COUNTS["run_chunk"] += 1
         key, k_start, k_eval = jax.random.split(rs.key, 3)
         # Finished envs restart from these states; drawn anew each chunk for diversity.
@@ -338,16 +343,27 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             "train/true_return": fin["true_return"] / n_ep,
             "train/episode_length": fin["length"] / n_ep,
             "train/returned_fraction": fin["returned"] / n_ep,
-        })
-        metrics.update(evaluate(rs.sac, k_eval))
-        # NaN / inf guard, checked on the device: a flag per quantity, read by the host once
-        # per chunk with the other metrics (no sync per step).
-        metrics.update({
+            # NaN / inf guard, checked on the device: a flag per quantity, read by the host
+            # once per chunk with the other metrics (no sync per step).
             "nonfinite/networks": 1.0 - _all_finite((rs.sac.policy_params, rs.sac.q_params,
                                                      rs.sac.log_alpha)),
             "nonfinite/losses": 1.0 - _all_finite(sac_m),
-            "nonfinite/eval_return": 1.0 - _all_finite(metrics["eval/return"]),
         })
+        return rs, metrics, k_eval
+
+    def evaluate_chunk(sac_state: SACState, key) -> dict:
+        """The chunk's evaluation (`evaluate`) and its non-finite flag."""
+        TRACE_COUNTS["evaluate"] += 1
+        metrics = evaluate(sac_state, key)
+        metrics["nonfinite/eval_return"] = 1.0 - _all_finite(metrics["eval/return"])
+        return metrics
+
+    def run_chunk(rs: RunState) -> tuple[RunState, dict]:
+        """`iterations_per_chunk` iterations then one evaluation; returns flat scalar metrics.
+        The same as `train_chunk` then `evaluate_chunk`, which the CLI compiles as two programs
+        (`compiled_chunk_parts`) so that the evaluation's compile need not delay training."""
+        rs, metrics, k_eval = train_chunk(rs)
+        metrics.update(evaluate_chunk(rs.sac, k_eval))
         return rs, metrics
 
     def update(sac_state, rstate, batch, key):
@@ -358,7 +374,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         lambda sac_state, env_state, episodes, start, key: collect(
             sac_state, env_state, episodes, start, key, random_actions=False)[:4],
         store, sample, update)
-    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages)
+    return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages,
+                   train_chunk, evaluate_chunk)
 
 
 def make_train(config: Config, initial_networks: dict | None = None
@@ -423,6 +440,14 @@ def place(trainer: Trainer, run_state: RunState) -> RunState:
     return jax.tree.map(parallel.global_array, run_state, shardings)
 
 
+def _seed_layout(trainer: Trainer):
+    """(the seeds' sharding, the RunState's shardings) on the trainer's mesh."""
+    mesh = trainer.mesh
+    shape = jax.eval_shape(jax.vmap(trainer.init, spmd_axis_name="seeds"),
+                           jax.ShapeDtypeStruct((trainer.config.num_seeds, 2), jnp.uint32))
+    return parallel.seeds_sharding(mesh), parallel.run_state_shardings(mesh, shape)
+
+
 def compiled_seed_functions(trainer: Trainer):
     """init and run_chunk vmapped over seeds and jitted; the run state is donated.
 
@@ -435,14 +460,29 @@ def compiled_seed_functions(trainer: Trainer):
                 jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0))
     v_init = jax.vmap(trainer.init, spmd_axis_name="seeds")
     v_chunk = jax.vmap(trainer.run_chunk, spmd_axis_name="seeds")
-    keys = parallel.seeds_sharding(mesh)
-    shape = jax.eval_shape(v_init, jax.ShapeDtypeStruct(
-        (trainer.config.num_seeds, 2), jnp.uint32))
-    state = parallel.run_state_shardings(mesh, shape)
+    keys, state = _seed_layout(trainer)
     init = jax.jit(v_init, in_shardings=keys, out_shardings=state)
     chunk = jax.jit(v_chunk, in_shardings=(state,), out_shardings=(state, keys),
                     donate_argnums=0)
     return init, chunk
+
+
+def compiled_chunk_parts(trainer: Trainer):
+    """`Trainer.train_chunk` and `Trainer.evaluate_chunk` vmapped over seeds and jitted, laid out
+    as `compiled_seed_functions` lays out the chunk (the run state donated to the first). The
+    two together compute what its chunk does, in two programs: the evaluation's (a second MJX
+    rollout, about a third of the chunk's compile) can compile while training runs."""
+    mesh = trainer.mesh
+    if mesh is None:
+        return (jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=0),
+                jax.jit(jax.vmap(trainer.evaluate_chunk)))
+    keys, state = _seed_layout(trainer)
+    train_chunk = jax.jit(jax.vmap(trainer.train_chunk, spmd_axis_name="seeds"),
+                          in_shardings=(state,), out_shardings=(state, keys, keys),
+                          donate_argnums=0)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate_chunk, spmd_axis_name="seeds"),
+                       in_shardings=(state.sac, keys), out_shardings=keys)
+    return train_chunk, evaluate
 
 
 def main(argv=None):  # pragma: no cover - thin wrapper, tested through a subprocess

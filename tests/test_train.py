@@ -41,7 +41,19 @@ def runs():
     again = chunked(keys[0])
     traces = train.TRACE_COUNTS["run_chunk"] - before
     vmapped = jax.device_get(jax.jit(jax.vmap(train.make_train(TINY)))(keys))
-    return dict(singles=singles, again=again, vmapped=vmapped, traces=traces)
+    # The CLI's path: all seeds, the chunk's training and its evaluation as two programs.
+    v_init, _ = train.compiled_seed_functions(trainer)
+    train_chunk, evaluate = train.compiled_chunk_parts(trainer)
+    before = dict(train.TRACE_COUNTS)
+    rs, ms = v_init(keys), []
+    for _ in range(TINY.num_chunks):
+        rs, m, k_eval = train_chunk(rs)
+        m.update(evaluate(rs.sac, k_eval))
+        ms.append(m)
+    parts = jax.device_get((rs, jax.tree.map(lambda *x: np.stack(x, axis=1), *ms)))
+    part_traces = {k: train.TRACE_COUNTS[k] - before.get(k, 0) for k in ("run_chunk", "evaluate")}
+    return dict(singles=singles, again=again, vmapped=vmapped, traces=traces, parts=parts,
+                part_traces=part_traces)
 
 
 def test_config_sizes_are_consistent():
@@ -69,6 +81,18 @@ def test_vmapped_seeds_equal_single_runs(runs):
     # Different seeds really differ.
     p0, p1 = (jax.tree.leaves(r[0].sac.policy_params)[0] for r in runs["singles"])
     assert not np.allclose(p0, p1)
+
+
+def test_chunk_in_two_programs_equals_the_chunk(runs):
+    # train_chunk then evaluate_chunk (compiled apart, as the CLI runs them) compute what
+    # run_chunk computes: the same final networks and the same metrics, chunk by chunk.
+    (rs_p, m_p), (rs_v, m_v) = runs["parts"], runs["vmapped"]
+    assert runs["part_traces"] == {"run_chunk": 1, "evaluate": 1}
+    assert set(m_p) == set(m_v)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    jax.tree.map(close, rs_p.sac.policy_params, rs_v.sac.policy_params)
+    for k in m_v:
+        np.testing.assert_allclose(m_p[k], m_v[k], rtol=1e-3, atol=1e-3, err_msg=k)
 
 
 def test_metrics_are_finite_and_counted(runs):
@@ -249,10 +273,13 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
 
     # The same run, killed with SIGKILL at random moments after its first rows appear (in a
-    # chunk, in a checkpoint write, ...) and resumed each time until it completes.
+    # chunk, in a checkpoint write, ...) and resumed each time until it completes. It runs with
+    # the chunk's evaluation compiled apart (--split-evaluation), the unbroken run without:
+    # the two paths give the same figures too.
     run, rng = tmp_path / "killed", random.Random(0)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    args = [*RESUME_RUN, "--run-dir", str(run)]
+    split = ["--split-evaluation"]
+    args = [*RESUME_RUN, *split, "--run-dir", str(run)]
     kills, log = 0, tmp_path / "launches.log"
     while True:
         with open(log, "a") as out:
@@ -268,7 +295,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
             proc.kill()
             proc.wait()
             kills += 1
-            args = [*RESUME_RUN, "--resume", str(run)]
+            args = [*RESUME_RUN, *split, "--resume", str(run)]
             continue
         assert proc.wait() == 0, log.read_text()[-3000:]
         break
@@ -276,6 +303,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     # Resumes continued from checkpoints (a restart from scratch would also match the unbroken
     # run, and prove nothing).
     assert "resuming from" in log.read_text()
+    assert json.loads((run / "summary.json").read_text())["evaluate_compile_seconds"] > 0
 
     a, b = _data_rows(unbroken / "metrics.csv"), _data_rows(run / "metrics.csv")
     assert [r["chunk"] for r in b] == [str(c) for c in range(1, 7)]  # none lost or repeated
