@@ -124,11 +124,13 @@ def test_cli_runs_on_4_devices_and_resumes_on_2(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by_time_limit"] and summary["chunks_completed"] == 1
     # ...then finished on 2: the buffer is re-laid out, config.json records the new layout.
-    r = _cli(*TINY, "--devices", "2", "--resume", str(run))
+    # With the chunk's evaluation compiled apart: its programs laid out over the mesh too.
+    r = _cli(*TINY, "--devices", "2", "--split-evaluation", "--resume", str(run))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "re-laid out from 4 to 2" in r.stdout
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["stopped_by_time_limit"] and summary["chunks_completed"] == 3
+    assert summary["evaluate_compile_seconds"] > 0
     assert json.loads((run / "config.json").read_text())["config"]["devices"] == 2
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3  # header + one row per chunk (one seed)
