@@ -80,7 +80,7 @@ class Args:
     """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
     after the training program, beside the first chunk: the first training step comes sooner.
     Off by default: on a 2-core CPU it brought the first step 5-12 s earlier but the end of
-    the last chunk 8-11 s later (the two programs take longer to compile than the one);
+    the last chunk 8-13 s later (the two programs take longer to compile than the one);
     not yet measured on a GPU (experiments/results/2026-12-13-profile/README.md)."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
