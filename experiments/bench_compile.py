@@ -4,21 +4,21 @@
     python experiments/bench_compile.py --env hopper --size demo --variants train_sac \
         --out /tmp/compile.json                                             # CPU smoke test
 
-The CLI compiles three programs per run: init (network init, anchor set, the random-action
-prefill; `train.compiled_seed_functions`) and the chunk in two parts
-(`train.compiled_chunk_parts`: the chunk's iterations, then its evaluation), the two parts in
-threads beside init. So the first training step comes after the longer of (init's compile +
-init's run) and the training part's compile; the evaluation's compile need only end before
-the first chunk does. Until session 12 the chunk was one program (`Trainer.run_chunk`, the
-iterations and the evaluation), and the first step waited on all of it. This script lowers
-and compiles, one after another in one process, for each variant (the training phase's plain
-SAC; retraining with srlar, from the shipped pi_pre as the CLI loads it), with the seeds axis
-vmapped as the CLI does:
+By default the CLI compiles two programs per run (`train.compiled_seed_functions`): init
+(network init, anchor set, the random-action prefill) and the chunk (`Trainer.run_chunk`: the
+chunk's iterations and its evaluation), the chunk in a thread beside init. So the first
+training step comes after the longer of (init's compile + init's run) and the chunk's
+compile. With `--split-evaluation` the chunk is two programs (`train.compiled_chunk_parts`:
+the iterations, then the evaluation), compiled one after the other in that thread: the first
+step waits only on the training part's compile, and the evaluation's need only end before
+the first chunk does. This script lowers and compiles, one after another in one process, for
+each variant (the training phase's plain SAC; retraining with srlar, from the shipped pi_pre
+as the CLI loads it), with the seeds axis vmapped as the CLI does:
 
 - init: `vmap(trainer.init)` (compile only; running it is the prefill);
-- chunk: `vmap(trainer.run_chunk)`, its state donated: the one-program chunk;
-- train_chunk: `vmap(trainer.train_chunk)`, its state donated: the CLI's training part;
-- evaluate: `vmap(trainer.evaluate_chunk)`: the CLI's evaluation part.
+- chunk: `vmap(trainer.run_chunk)`, its state donated: the one-program chunk (the default);
+- train_chunk: `vmap(trainer.train_chunk)`, its state donated: the split's training part;
+- evaluate: `vmap(trainer.evaluate_chunk)`: the split's evaluation part.
 
 Each figure is the median of --repeats fresh compiles (`jax.clear_caches()` between them; no
 persistent compilation cache), in seconds, written to --out with the device kind.
