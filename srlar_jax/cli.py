@@ -403,9 +403,10 @@ def _main(argv=None) -> int:
           f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
 
     trainer = train_lib.make_trainer(cfg, initial, mesh)
-    init, chunk = train_lib.compiled_seed_functions(trainer)
+    layout = train_lib.seed_layout(trainer)
+    init, chunk = train_lib.compiled_seed_functions(trainer, layout)
     if args.split_evaluation:
-        chunk, evaluate = train_lib.compiled_chunk_parts(trainer)
+        chunk, evaluate = train_lib.compiled_chunk_parts(trainer, layout)
     keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
     done = committed_checkpoints(ckpt_dir) if args.resume is not None else []

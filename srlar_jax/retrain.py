@@ -50,6 +50,7 @@ class Retrainer(NamedTuple):
     label_returns: Callable[[SACState, RetrainState, Transition], Transition]  # time-major chunk
     observe_returns: Callable[[RetrainState, Transition], RetrainState]
     update: Callable  # (sac_state, retrain_state, batch, key) -> (sac_state, retrain_state, metrics)
+    aux_rewards: Callable  # (sac_state, retrain_state, batch, obs, action, key) -> r_aux
     encoder: networks.Encoder
     discriminator: networks.Discriminator
 
@@ -145,6 +146,43 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             return rstate
         return rstate.replace(return_range=rstate.return_range.update(trs.return_to_go))
 
+    def _pool_bins(rstate, batch):
+        """Bins of the anchor-sampling pool: the anchor set's rows, then the batch's."""
+        rng, aset = rstate.return_range, rstate.anchor_set
+        return abstraction.bin_index(jnp.concatenate([aset.return_to_go, batch.return_to_go]),
+                                     rng.r_min, rng.r_max, K)
+
+    def aux_of(sac_state, rstate, params, batch, phi, key):
+        """Eq. 2 for the embeddings `phi` (B', D), with anchors drawn from the anchor set and
+        `batch` (a replay batch): (r_aux (B',), the anchors)."""
+        aset = rstate.anchor_set
+        pool_obs = jnp.concatenate([aset.obs, batch.obs])
+        pool_act = jnp.concatenate([aset.action, batch.action])
+        pool_bins = _pool_bins(rstate, batch)
+        # B+ from the anchor set and the batch, B- from the batch (replay) rows only: the
+        # anchor set is pi_pre upright, not the low-return OOD data B- stands for.
+        from_replay = jnp.arange(pool_bins.shape[0]) >= aset.obs.shape[0]
+        anchors = aux_reward.sample_anchors(key, pool_bins, jnp.ones_like(pool_bins, bool),
+                                            K, P, N, negative_valid=from_replay)
+        idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
+        phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
+                                   pool_act[idx])
+        d_plus, d_minus = aux_reward.distance_sums(
+            phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
+            phi_anchor[P * N:], anchors.negative_mask, r.distance)
+        r_aux = jax.lax.stop_gradient(
+            aux_reward.aux_reward(d_plus, d_minus, r.aux_alpha, r.max_aux_reward,
+                                  anchors=anchors))
+        return r_aux, anchors
+
+    def aux_rewards(sac_state, rstate, batch, obs, action, key):
+        """r_aux (Eq. 2) of any state-action pairs (obs raw, as stored) under the current
+        encoder, with anchors drawn as `update` draws them for `batch`: e.g. to see how it
+        grades the states before a return (experiments/probe_aux_shaping.py)."""
+        params = rstate.encoder_params
+        phi = encoder.apply(params["encoder"], normalize(sac_state, obs), action)
+        return aux_of(sac_state, rstate, params, batch, phi, key)[0]
+
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key):
         """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
         the encoder on Eq. 1."""
@@ -153,10 +191,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
             params, rng, aset = rstate.encoder_params, rstate.return_range, rstate.anchor_set
             b = batch.obs.shape[0]
-            pool_obs = jnp.concatenate([aset.obs, batch.obs])
-            pool_act = jnp.concatenate([aset.action, batch.action])
-            pool_bins = abstraction.bin_index(
-                jnp.concatenate([aset.return_to_go, batch.return_to_go]), rng.r_min, rng.r_max, K)
+            pool_bins = _pool_bins(rstate, batch)
 
             # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows: without
             # the anchors, early retraining batches (all OOD, return ~0) hold no B+ pair. The
@@ -171,21 +206,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
                 params, e_obs, e_act, perm, e_bins, e_pos)
 
-            # B+ from the anchor set and the batch, B- from the batch (replay) rows only: the
-            # anchor set is pi_pre upright, not the low-return OOD data B- stands for.
-            from_replay = jnp.arange(pool_bins.shape[0]) >= aset.obs.shape[0]
-            anchors = aux_reward.sample_anchors(k_anchor, pool_bins, jnp.ones_like(pool_bins, bool),
-                                                K, P, N, negative_valid=from_replay)
-            idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
-            phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
-                                       pool_act[idx])
-            phi = e_phi[:b]  # an aux output of value_and_grad: no gradient flows back
-            d_plus, d_minus = aux_reward.distance_sums(
-                phi, phi_anchor[: P * N].reshape(P, N, -1), anchors.positive_mask,
-                phi_anchor[P * N:], anchors.negative_mask, r.distance)
-            r_aux = jax.lax.stop_gradient(
-                aux_reward.aux_reward(d_plus, d_minus, r.aux_alpha, r.max_aux_reward,
-                                      anchors=anchors))
+            r_aux, anchors = aux_of(sac_state, rstate, params, batch, phi=e_phi[:b],
+                                    key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
 
@@ -212,4 +234,5 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
-    return Retrainer(init, label_returns, observe_returns, update, encoder, discriminator)
+    return Retrainer(init, label_returns, observe_returns, update, aux_rewards, encoder,
+                     discriminator)

@@ -440,49 +440,48 @@ def place(trainer: Trainer, run_state: RunState) -> RunState:
     return jax.tree.map(parallel.global_array, run_state, shardings)
 
 
-def _seed_layout(trainer: Trainer):
-    """(the seeds' sharding, the RunState's shardings) on the trainer's mesh."""
+def seed_layout(trainer: Trainer):
+    """(the seeds' sharding, the RunState's shardings) on the trainer's mesh; (None, None)
+    without one. Pass it to `compiled_seed_functions` and `compiled_chunk_parts` to build both
+    from one trace of init."""
     mesh = trainer.mesh
+    if mesh is None:
+        return None, None
     shape = jax.eval_shape(jax.vmap(trainer.init, spmd_axis_name="seeds"),
                            jax.ShapeDtypeStruct((trainer.config.num_seeds, 2), jnp.uint32))
     return parallel.seeds_sharding(mesh), parallel.run_state_shardings(mesh, shape)
 
 
-def compiled_seed_functions(trainer: Trainer):
+def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=()):
+    """fn vmapped over seeds and jitted; on the trainer's mesh with those shardings, the seeds'
+    axis named "seeds" for the functions' sharding constraints."""
+    if trainer.mesh is None:
+        return jax.jit(jax.vmap(fn), donate_argnums=donate)
+    return jax.jit(jax.vmap(fn, spmd_axis_name="seeds"), in_shardings=in_shardings,
+                   out_shardings=out_shardings, donate_argnums=donate)
+
+
+def compiled_seed_functions(trainer: Trainer, layout=None):
     """init and run_chunk vmapped over seeds and jitted; the run state is donated.
 
     With the trainer's mesh the run state is laid out by
     `parallel.run_state_shardings` (seeds over "seeds"; envs and buffer rows over "data") and
-    stays so from chunk to chunk."""
-    mesh = trainer.mesh
-    if mesh is None:
-        return (jax.jit(jax.vmap(trainer.init)),
-                jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0))
-    v_init = jax.vmap(trainer.init, spmd_axis_name="seeds")
-    v_chunk = jax.vmap(trainer.run_chunk, spmd_axis_name="seeds")
-    keys, state = _seed_layout(trainer)
-    init = jax.jit(v_init, in_shardings=keys, out_shardings=state)
-    chunk = jax.jit(v_chunk, in_shardings=(state,), out_shardings=(state, keys),
-                    donate_argnums=0)
-    return init, chunk
+    stays so from chunk to chunk. `layout`: `seed_layout(trainer)`, if already at hand."""
+    keys, state = layout or seed_layout(trainer)
+    return (_jit_over_seeds(trainer, trainer.init, keys, state),
+            _jit_over_seeds(trainer, trainer.run_chunk, (state,), (state, keys), donate=0))
 
 
-def compiled_chunk_parts(trainer: Trainer):
+def compiled_chunk_parts(trainer: Trainer, layout=None):
     """`Trainer.train_chunk` and `Trainer.evaluate_chunk` vmapped over seeds and jitted, laid out
     as `compiled_seed_functions` lays out the chunk (the run state donated to the first). The
     two together compute what its chunk does, in two programs: the evaluation's (a second MJX
     rollout, about a third of the chunk's compile) can compile while training runs."""
-    mesh = trainer.mesh
-    if mesh is None:
-        return (jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=0),
-                jax.jit(jax.vmap(trainer.evaluate_chunk)))
-    keys, state = _seed_layout(trainer)
-    train_chunk = jax.jit(jax.vmap(trainer.train_chunk, spmd_axis_name="seeds"),
-                          in_shardings=(state,), out_shardings=(state, keys, keys),
-                          donate_argnums=0)
-    evaluate = jax.jit(jax.vmap(trainer.evaluate_chunk, spmd_axis_name="seeds"),
-                       in_shardings=(state.sac, keys), out_shardings=keys)
-    return train_chunk, evaluate
+    keys, state = layout or seed_layout(trainer)
+    return (_jit_over_seeds(trainer, trainer.train_chunk, (state,), (state, keys, keys),
+                            donate=0),
+            _jit_over_seeds(trainer, trainer.evaluate_chunk,
+                            (None if state is None else state.sac, keys), keys))
 
 
 def main(argv=None):  # pragma: no cover - thin wrapper, tested through a subprocess

@@ -316,3 +316,37 @@ def test_reset_temperature_starts_at_init_alpha(reset):
     np.testing.assert_allclose(np.exp(float(rs.sac.log_alpha)), expected, rtol=1e-6)
     # The rest of pi_pre is loaded either way.
     jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
+
+
+def test_aux_rewards_of_a_batch_are_what_the_step_adds_to_its_reward():
+    # `Retrainer.aux_rewards` (r_aux of any rows, for probes) on the batch's own rows, with the
+    # anchor key the step draws, gives the r_aux the step logs; and the step adds it only
+    # where the next state is OOD (retrain.aux_reward_where "ood").
+    from srlar_jax import retrain
+
+    cfg, env, sac = _srlar_parts()
+    m_rows = 64
+    k = jax.random.split(jax.random.PRNGKey(7), 8)
+    saved = retrain.AnchorSet(jax.random.normal(k[0], (m_rows, env.observation_size)),
+                              jax.random.uniform(k[1], (m_rows, env.action_size), minval=-1, maxval=1),
+                              jnp.linspace(0.0, 100.0, m_rows))
+    state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=state.policy_params)
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(state, jax.random.PRNGKey(2))
+    b = cfg.batch_size
+    z = jnp.zeros(b)
+    ood = (jnp.arange(b) % 2).astype(jnp.float32)
+    batch = Transition(jax.random.normal(k[2], (b, env.observation_size)),
+                       jax.random.uniform(k[3], (b, env.action_size), minval=-1, maxval=1), z,
+                       jax.random.normal(k[4], (b, env.observation_size)), z, z, ood,
+                       jax.random.uniform(k[5], (b,), minval=0.0, maxval=100.0), z, ood)
+    key = jax.random.PRNGKey(4)
+    _, _, m = retrainer.update(state, rstate, batch, key)
+    k_anchor = jax.random.split(key, 4)[0]
+    r_aux = np.asarray(retrainer.aux_rewards(state, rstate, batch, batch.obs, batch.action,
+                                             k_anchor))
+    assert float(m["retrain/aux_reward_defined"]) == 1.0 and r_aux.min() > 0
+    np.testing.assert_allclose(float(m["retrain/aux_reward"]), r_aux.mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(m["retrain/aux_reward_applied"]),
+                               (r_aux * np.asarray(ood)).mean(), rtol=1e-5)
