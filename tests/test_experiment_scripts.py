@@ -33,6 +33,17 @@ def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     assert "| srlar |" in res["table"]
 
 
+def test_compile_bench_times_each_program(tmp_path):
+    out = tmp_path / "compile.json"
+    p = _run("bench_compile.py", "--env", "hopper", "--size", "demo", "--variants", "train_sac",
+             "--out", str(out))
+    assert p.returncode == 0, p.stderr[-3000:]
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["variant"] == "train_sac" and row["phase"] == "train"
+    assert all(row[k] > 0 for k in ("init_s", "chunk_s", "train_chunk_s", "evaluate_s"))
+    assert abs(row["chunk_minus_evaluate_s"] - (row["chunk_s"] - row["evaluate_s"])) < 1e-9
+
+
 def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     out = tmp_path / "enc.json"
     p = _run("bench_encoder_step.py", "--batch", "64", "--repeats", "2", "--out", str(out))
