@@ -22,6 +22,27 @@ def test_shipped_policy_loads_with_its_metadata(name):
     assert np.all(np.isfinite(jax.tree.leaves(tree)[0]))
 
 
+@pytest.mark.parametrize("name", [t for t in envs.TASKS
+                                  if checkpoint.shipped_dir(t, "sero").exists()])
+def test_shipped_sero_policy_loads_with_its_variance_map(name):
+    # SeRO's dropout pi_pre of each task shipped (`<env>-sero`): its networks fit the default
+    # SAC, and its variance map m_j was recorded over the training iterations (no stale-map
+    # warning), one positive entry per last hidden unit.
+    import json
+    import warnings
+
+    env, obs, act = _sizes(name)
+    path = checkpoint.shipped_dir(name, "sero")
+    tree, meta = checkpoint.load_pretrained_dir(path, name, obs, act, SACConfig())
+    assert meta["method"] == "sero" and meta["phase"] == "train"
+    assert np.all(np.isfinite(jax.tree.leaves(tree)[0]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
+        vm = checkpoint.sero_variance_max(json.loads((path / "pretrained.json").read_text()),
+                                          path.name, SACConfig())
+    assert len(vm) == SACConfig().policy_hidden[-1] and min(vm) > 0
+
+
 def test_shipped_policy_of_other_widths_is_refused():
     env, obs, act = _sizes("ant")
     with pytest.raises(checkpoint.CheckpointError, match="config expects"):
