@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srlar_jax import checkpoint, config as config_lib, envs, train
+from srlar_jax import checkpoint, cli, config as config_lib, train
 
 # Steps before the first return, grouped: [lo, hi] inclusive.
 GROUPS = ((1, 1), (2, 5), (6, 20), (21, 50), (51, 100), (101, 10**9))
@@ -125,13 +125,9 @@ def main():
         batch_size=args.batch_size,
         total_env_steps=args.min_replay_size + 4 * args.num_envs * base.unroll_length)
     config_lib.validate(cfg)
-    path = checkpoint.shipped_dir(cfg.env)
-    env_probe = envs.make(cfg.env, "recover", cfg.episode_length)
-    nets, _ = checkpoint.load_pretrained_dir(path, cfg.env, env_probe.observation_size,
-                                             env_probe.action_size, cfg.sac)
-    nets["anchor_set"] = checkpoint.load_anchor_set(path, env_probe.observation_size,
-                                                    env_probe.action_size)
+    nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
+    env_probe = trainer.env  # the recovery env
     retrainer = trainer.retrainer
     t0 = time.time()
     key = jax.random.PRNGKey(args.seed)

@@ -28,7 +28,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from srlar_jax import abstraction, checkpoint, config as config_lib, envs, train
+from srlar_jax import abstraction, checkpoint, cli, config as config_lib, train
 
 
 def main():
@@ -53,12 +53,7 @@ def main():
         retrain=dataclasses.replace(base.retrain, label_critic=args.label_critic,
                                     return_range=args.return_range,
                                     label_ood_value=args.label_ood_value))
-    env = envs.make(cfg.env, "recover", cfg.episode_length)
-    path = checkpoint.shipped_dir(cfg.env)
-    nets, _ = checkpoint.load_pretrained_dir(path, cfg.env, env.observation_size,
-                                             env.action_size, cfg.sac)
-    anchors = checkpoint.load_anchor_set(path, env.observation_size, env.action_size)
-    nets["anchor_set"] = anchors
+    nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     rs = jax.device_get(jax.jit(trainer.init)(jax.random.PRNGKey(args.seed)))
 
@@ -66,7 +61,7 @@ def main():
     data = rs.buffer.data
     z = np.asarray(data.return_to_go[:n])
     flipped = np.asarray(data.obs_ood[:n]) > 0
-    za = np.asarray(anchors.return_to_go)
+    za = np.asarray(rs.retrain.anchor_set.return_to_go)
     rng = rs.retrain.return_range
     K, P = cfg.retrain.num_bins, cfg.retrain.num_positive_bins
 

@@ -152,13 +152,13 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         return abstraction.bin_index(jnp.concatenate([aset.return_to_go, batch.return_to_go]),
                                      rng.r_min, rng.r_max, K)
 
-    def aux_of(sac_state, rstate, params, batch, phi, key):
+    def aux_of(sac_state, rstate, params, batch, pool_bins, phi, key):
         """Eq. 2 for the embeddings `phi` (B', D), with anchors drawn from the anchor set and
-        `batch` (a replay batch): (r_aux (B',), the anchors)."""
+        `batch` (a replay batch), whose bins are `pool_bins` (`_pool_bins`): (r_aux (B',), the
+        anchors)."""
         aset = rstate.anchor_set
         pool_obs = jnp.concatenate([aset.obs, batch.obs])
         pool_act = jnp.concatenate([aset.action, batch.action])
-        pool_bins = _pool_bins(rstate, batch)
         # B+ from the anchor set and the batch, B- from the batch (replay) rows only: the
         # anchor set is pi_pre upright, not the low-return OOD data B- stands for.
         from_replay = jnp.arange(pool_bins.shape[0]) >= aset.obs.shape[0]
@@ -181,7 +181,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         grades the states before a return (experiments/probe_aux_shaping.py)."""
         params = rstate.encoder_params
         phi = encoder.apply(params["encoder"], normalize(sac_state, obs), action)
-        return aux_of(sac_state, rstate, params, batch, phi, key)[0]
+        return aux_of(sac_state, rstate, params, batch, _pool_bins(rstate, batch), phi, key)[0]
 
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key):
         """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
@@ -206,7 +206,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
                 params, e_obs, e_act, perm, e_bins, e_pos)
 
-            r_aux, anchors = aux_of(sac_state, rstate, params, batch, phi=e_phi[:b],
+            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=e_phi[:b],
                                     key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
