@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from typing import Literal
 
 import jax
@@ -282,6 +283,14 @@ def _require(ok: bool, field: str, message: str):
         raise ConfigError(field, message)
 
 
+def _require_choice(obj, name: str, prefix: str):
+    """`obj.name` must be one of the values of its field's `Literal[...]` annotation."""
+    choices = typing.get_args(typing.get_type_hints(type(obj))[name])
+    v = getattr(obj, name)
+    _require(v in choices, prefix + name,
+             f"must be one of {', '.join(map(str, choices))}, got {v!r}")
+
+
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -380,20 +389,11 @@ def validate(c: Config) -> None:
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")
-    _require(r.kl_where in ("in_distribution", "everywhere", "anchor_set"), "retrain.kl_where",
-             f"must be in_distribution, everywhere or anchor_set, got {r.kl_where!r}")
+    for name in ("kl_where", "label_critic", "label_ood_value", "return_range",
+                 "aux_reward_where", "distance"):
+        _require_choice(r, name, "retrain.")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
-    _require(r.label_critic in ("pretrained", "current"), "retrain.label_critic",
-             f"must be pretrained or current, got {r.label_critic!r}")
-    _require(r.label_ood_value in ("zero", "critic"), "retrain.label_ood_value",
-             f"must be zero or critic, got {r.label_ood_value!r}")
-    _require(r.return_range in ("running", "anchor_set"), "retrain.return_range",
-             f"must be running or anchor_set, got {r.return_range!r}")
-    _require(r.aux_reward_where in ("ood", "everywhere"), "retrain.aux_reward_where",
-             f"must be ood or everywhere, got {r.aux_reward_where!r}")
-    _require(r.distance in ("euclidean", "cosine"), "retrain.distance",
-             f"must be euclidean or cosine, got {r.distance!r}")
 
 
 def detect_size() -> Size:
