@@ -29,7 +29,6 @@ evaluation; "train_chunk_s" measures that program.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import pathlib
 import statistics
@@ -37,11 +36,8 @@ import time
 
 import jax
 
-from srlar_jax import cli, config as config_lib, train
-
-VARIANTS = {"train_sac": ("train", "sac"), "srlar": ("recover", "srlar"),
-            "sac": ("recover", "sac"), "sero": ("recover", "sero")}
-
+from _variants import VARIANTS, variant_config, variant_trainer
+from srlar_jax import train
 
 def _compile_seconds(fn, args, repeats: int) -> float:
     times = []
@@ -55,12 +51,8 @@ def _compile_seconds(fn, args, repeats: int) -> float:
 
 def bench_variant(name: str, args) -> dict:
     phase, method = VARIANTS[name]
-    base = config_lib.preset(args.env, args.size, phase)
-    cfg = dataclasses.replace(base, num_seeds=args.seeds,
-                              retrain=dataclasses.replace(base.retrain, method=method))
-    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
-               if phase == "recover" else None)
-    trainer = train.make_trainer(cfg, initial)
+    cfg = variant_config(name, args.env, args.size, num_seeds=args.seeds)
+    trainer = variant_trainer(name, cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     v_init = jax.jit(jax.vmap(trainer.init))
     rs = jax.eval_shape(v_init, keys)

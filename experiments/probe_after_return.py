@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _rollouts import held_random_start
 from srlar_jax import checkpoint, envs, evaluate, sac as sac_lib
 
 BEHAVIOURS = ("random", "zero", "pi_pre")
@@ -49,11 +50,8 @@ def make_probe(env, sac, nets, num_envs: int, num_steps: int, hold: int, before=
     until the first return instead of the held random actions; "random" after the return is
     then that policy carrying on."""
     def run(key, behaviour: str):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-        blocks = -(-num_steps // hold)
-        random_actions = jax.random.uniform(k_act, (blocks, num_envs, env.action_size),
-                                            minval=-1.0, maxval=1.0)
+        state, random_actions = held_random_start(env, key, num_envs, num_steps, hold)
+        k_act = jax.random.split(key)[1]  # the actions' key; `before` samples with it
 
         def step(carry, t):
             state, alive, terminated = carry

@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _rollouts import held_random_start
 from srlar_jax import checkpoint, envs, evaluate, networks, sac as sac_lib
 
 SATURATED = 0.95  # |tanh(mean)| above this: the mean action is at the end of its range
@@ -59,14 +60,9 @@ SATURATED = 0.95  # |tanh(mean)| above this: the mean action is at the end of it
 def collect_states(env, num_envs: int, num_steps: int, hold: int, key):
     """(obs, ood of obs, ood of the next state) of every step of `num_envs` recovery episodes
     under held random actions."""
-    k_reset, k_act = jax.random.split(key)
-    blocks = -(-num_steps // hold)
-    actions = jax.random.uniform(k_act, (blocks, num_envs, env.action_size), minval=-1.0,
-                                 maxval=1.0)
-
     @jax.jit
     def run():
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+        state, actions = held_random_start(env, key, num_envs, num_steps, hold)
 
         def step(state, t):
             nxt = jax.vmap(env.step)(state, actions[t // hold])

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _rollouts import held_random_start
 from srlar_jax import checkpoint, envs, evaluate, sac as sac_lib
 
 
@@ -54,24 +55,13 @@ def load_actors(names, env):
     return actors
 
 
-def _random_rollout_start(env, key, num_envs: int, num_steps: int, hold: int):
-    """The recovery resets and the uniform random actions (one block per `hold` steps) of the
-    rollout both probes replay: the same key gives the same rollout."""
-    k_reset, k_act = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-    blocks = -(-num_steps // hold)
-    actions = jax.random.uniform(k_act, (blocks, num_envs, env.action_size), minval=-1.0,
-                                 maxval=1.0)
-    return state, actions
-
-
 def make_probe(env, actors, num_envs: int, num_steps: int, hold: int):
     """A jitted `probe(key)`: per step, the OOD flag of the state, of the next state under the
     random action, and of the next state under each policy's action."""
     v_step = jax.vmap(env.step)
 
     def probe(key):
-        state, actions = _random_rollout_start(env, key, num_envs, num_steps, hold)
+        state, actions = held_random_start(env, key, num_envs, num_steps, hold)
 
         def step(state, t):
             nxt = v_step(state, actions[t // hold])
@@ -97,7 +87,7 @@ def make_lead_probe(env, actors, leads, window: int, num_envs: int, num_steps: i
     v_step = jax.vmap(env.step)
 
     def probe(key, first_turn):
-        state, actions = _random_rollout_start(env, key, num_envs, num_steps, hold)
+        state, actions = held_random_start(env, key, num_envs, num_steps, hold)
         keys = [(n, k) for n in actors for k in leads]
         branches = {nk: state for nk in keys}
         back = {nk: jnp.zeros(num_envs, bool) for nk in keys}

@@ -43,12 +43,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from srlar_jax import cli, config as config_lib, train
+from _variants import VARIANTS, variant_config, variant_trainer
 
 STAGES = ("collect", "store", "sample", "update")
-VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
-            "kl_only": ("recover", "kl_only"), "srlar": ("recover", "srlar"),
-            "aux_only": ("recover", "aux_only")}
 
 
 def _median_seconds(step, state, repeats: int):
@@ -64,16 +61,13 @@ def _median_seconds(step, state, repeats: int):
 
 def profile_variant(name: str, args) -> dict:
     phase, method = VARIANTS[name]
-    base = config_lib.preset(args.env, args.size, phase)
-    cfg = dataclasses.replace(
-        base, num_seeds=1, min_replay_size=min(base.min_replay_size, args.min_replay_size),
-        num_evals=1, retrain=dataclasses.replace(base.retrain, method=method))
+    cfg = variant_config(name, args.env, args.size, num_seeds=1, num_evals=1)
+    cfg = dataclasses.replace(cfg, min_replay_size=min(cfg.min_replay_size, args.min_replay_size))
     # One chunk of exactly --iterations iterations after the prefill.
     cfg = dataclasses.replace(cfg, total_env_steps=cfg.prefill_iterations * cfg.steps_per_iteration
                               + args.iterations * cfg.steps_per_iteration)
     assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
-    initial = cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0] if phase == "recover" else None
-    trainer = train.make_trainer(cfg, initial)
+    trainer = variant_trainer(name, cfg)
     st, g = trainer.stages, cfg.grad_updates_per_iteration
     key = jax.random.PRNGKey(args.seed)
     keys = lambda i: jax.random.fold_in(key, i + 1)  # noqa: E731

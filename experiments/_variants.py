@@ -1,0 +1,33 @@
+"""The benchmark variants of bench_compile.py and profile_step.py: a name for each
+(phase, retraining method) pair, and the trainer a run of it would build.
+
+A "recover" variant starts from the pi_pre that `retrain.pretrained` names (the shipped one
+for the task by default) and its anchor set, loaded as the CLI loads them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from srlar_jax import cli, config as config_lib, train
+
+VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
+            "kl_only": ("recover", "kl_only"), "srlar": ("recover", "srlar"),
+            "aux_only": ("recover", "aux_only"), "sero": ("recover", "sero")}
+
+
+def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Config:
+    """The preset of `env` at `size` for variant `name`'s phase, with its retraining method
+    and the top-level config fields in `changes`."""
+    phase, method = VARIANTS[name]
+    base = config_lib.preset(env, size, phase)
+    return dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, method=method),
+                               **changes)
+
+
+def variant_trainer(name: str, cfg: config_lib.Config) -> train.Trainer:
+    """The trainer of `cfg`, with pi_pre and its anchor set loaded for a "recover" variant."""
+    phase, _ = VARIANTS[name]
+    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+               if phase == "recover" else None)
+    return train.make_trainer(cfg, initial)
