@@ -40,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srlar_jax import checkpoint, cli, config as config_lib, train
+from _rollouts import held_random_start
+from srlar_jax import abstraction, checkpoint, cli, config as config_lib, train
 
 # Steps before the first return, grouped: [lo, hi] inclusive.
 GROUPS = ((1, 1), (2, 5), (6, 20), (21, 50), (51, 100), (101, 10**9))
@@ -49,11 +50,7 @@ GROUPS = ((1, 1), (2, 5), (6, 20), (21, 50), (51, 100), (101, 10**9))
 def rollout(env, num_envs: int, num_steps: int, hold: int, key):
     """Recovery-env states under held uniform random actions: obs (T, E, O), actions (T, E, A),
     and each env's first step in distribution (T where it never returned)."""
-    k_reset, k_act = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-    blocks = -(-num_steps // hold)
-    actions = jax.random.uniform(k_act, (blocks, num_envs, env.action_size), minval=-1.0,
-                                 maxval=1.0)
+    state, actions = held_random_start(env, key, num_envs, num_steps, hold)
 
     def step(state, t):
         a = actions[t // hold]
@@ -80,7 +77,9 @@ def table(paths) -> str:
         for row in d["scores"]:
             cells = [f"{row['groups'][g]['median']:.3f}" if g in row["groups"] else "-"
                      for g in TABLE_GROUPS]
-            lines.append(f"| {os.path.basename(path)} | {' '.join(d.get('retrain_changes', [])) or '-'} "
+            changes = d.get("retrain_changes", []) + (
+                [f"unroll_length={d['unroll_length']}"] if d.get("unroll_length", 1) != 1 else [])
+            lines.append(f"| {os.path.basename(path)} | {' '.join(changes) or '-'} "
                          f"| {row['updates']} | " + " | ".join(cells)
                          + f" | {row['spearman_r_aux_vs_nearness']:.3f} |")
     return "\n".join(lines)
@@ -100,6 +99,9 @@ def main():
     p.add_argument("--probe-steps", type=int, default=500)
     p.add_argument("--hold", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--unroll-length", type=int, default=None,
+                   help="env steps per collection chunk, so per return label (the preset's: 1); "
+                        "longer chunks give multi-step labels")
     p.add_argument("--retrain", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="retrain config fields to change, e.g. lambda2=0 distance=cosine")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
@@ -120,10 +122,11 @@ def main():
         changes[name] = (value.lower() in ("1", "true") if isinstance(current, bool)
                          else type(current)(value))
     base = dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, **changes))
+    unroll = args.unroll_length or base.unroll_length
     cfg = dataclasses.replace(
         base, num_seeds=1, num_envs=args.num_envs, min_replay_size=args.min_replay_size,
-        batch_size=args.batch_size,
-        total_env_steps=args.min_replay_size + 4 * args.num_envs * base.unroll_length)
+        batch_size=args.batch_size, unroll_length=unroll,
+        total_env_steps=args.min_replay_size + 4 * args.num_envs * unroll)
     config_lib.validate(cfg)
     nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
@@ -188,11 +191,28 @@ def main():
 
     out = {"env": cfg.env, "num_envs": cfg.num_envs, "prefill_rows": int(rs.buffer.size),
            "batch_size": cfg.batch_size, "probe_envs": args.probe_envs,
-           "probe_steps": args.probe_steps, "hold": args.hold,
+           "probe_steps": args.probe_steps, "hold": args.hold, "unroll_length": cfg.unroll_length,
            "probe_returned": int((first < args.probe_steps).sum()),
            "device": str(jax.devices()[0].device_kind), "retrain_changes": args.retrain,
            "retrain": dataclasses.asdict(cfg.retrain),
            "scores": []}
+    # The prefill's return labels (Z of Eq. 1's bins): their spread, and the share at or above
+    # B+'s lower edge, for the rows whose next state is flipped and those back upright.
+    size = int(rs.buffer.size)
+    data = jax.device_get(jax.tree.map(lambda x: x[:size], rs.buffer.data))
+    rng_ = jax.device_get(rs.retrain.return_range)
+    edge = float(abstraction.positive_edge(rng_.r_min, rng_.r_max, cfg.retrain.num_bins,
+                                           cfg.retrain.num_positive_bins))
+    z = np.asarray(data.return_to_go)
+    flipped = np.asarray(data.ood) > 0.5
+    out["prefill_labels"] = {
+        "r_min": float(rng_.r_min), "r_max": float(rng_.r_max), "positive_edge": edge,
+        **{name: {"n": int(m.sum()), "quantiles_5_50_95": np.percentile(z[m], [5, 50, 95]).tolist()
+                  if m.any() else None, "at_or_above_edge": float((z[m] >= edge).mean()) if m.any() else None}
+           for name, m in (("next state flipped", flipped), ("next state upright", ~flipped))}}
+    print(f"prefill labels over [{float(rng_.r_min):.1f}, {float(rng_.r_max):.1f}], B+ from {edge:.1f}: "
+          + "; ".join(f"{k}: n {v['n']}, 5/50/95% {v['quantiles_5_50_95']}, in B+ {v['at_or_above_edge']}"
+                      for k, v in out["prefill_labels"].items() if isinstance(v, dict)), flush=True)
     done = 0
     for n in args.updates:
         steps = n - done
