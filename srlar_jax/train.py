@@ -342,6 +342,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             "train/return": fin["return"] / n_ep,
             "train/true_return": fin["true_return"] / n_ep,
             "train/episode_length": fin["length"] / n_ep,
+            # Over the episodes that ended in this chunk (README: it swings with the bursts of
+            # synchronized time-limit truncations; unfinished episodes are not counted).
             "train/returned_fraction": fin["returned"] / n_ep,
             # NaN / inf guard, checked on the device: a flag per quantity, read by the host
             # once per chunk with the other metrics (no sync per step).
