@@ -39,6 +39,7 @@ import jax
 from _variants import VARIANTS, variant_config, variant_trainer
 from srlar_jax import train
 
+
 def _compile_seconds(fn, args, repeats: int) -> float:
     times = []
     for _ in range(repeats):
