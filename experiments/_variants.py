@@ -25,9 +25,8 @@ def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Conf
                                **changes)
 
 
-def variant_trainer(name: str, cfg: config_lib.Config) -> train.Trainer:
-    """The trainer of `cfg`, with pi_pre and its anchor set loaded for a "recover" variant."""
-    phase, _ = VARIANTS[name]
+def variant_trainer(cfg: config_lib.Config) -> train.Trainer:
+    """The trainer of `cfg`, with pi_pre and its anchor set loaded for the "recover" phase."""
     initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
-               if phase == "recover" else None)
+               if cfg.phase == "recover" else None)
     return train.make_trainer(cfg, initial)

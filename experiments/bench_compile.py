@@ -53,7 +53,7 @@ def _compile_seconds(fn, args, repeats: int) -> float:
 def bench_variant(name: str, args) -> dict:
     phase, method = VARIANTS[name]
     cfg = variant_config(name, args.env, args.size, num_seeds=args.seeds)
-    trainer = variant_trainer(name, cfg)
+    trainer = variant_trainer(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     v_init = jax.jit(jax.vmap(trainer.init))
     rs = jax.eval_shape(v_init, keys)

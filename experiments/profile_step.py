@@ -67,7 +67,7 @@ def profile_variant(name: str, args) -> dict:
     cfg = dataclasses.replace(cfg, total_env_steps=cfg.prefill_iterations * cfg.steps_per_iteration
                               + args.iterations * cfg.steps_per_iteration)
     assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
-    trainer = variant_trainer(name, cfg)
+    trainer = variant_trainer(cfg)
     st, g = trainer.stages, cfg.grad_updates_per_iteration
     key = jax.random.PRNGKey(args.seed)
     keys = lambda i: jax.random.fold_in(key, i + 1)  # noqa: E731

@@ -283,12 +283,14 @@ def _require(ok: bool, field: str, message: str):
         raise ConfigError(field, message)
 
 
-def _require_choice(obj, name: str, prefix: str):
-    """`obj.name` must be one of the values of its field's `Literal[...]` annotation."""
-    choices = typing.get_args(typing.get_type_hints(type(obj))[name])
-    v = getattr(obj, name)
-    _require(v in choices, prefix + name,
-             f"must be one of {', '.join(map(str, choices))}, got {v!r}")
+def _require_choices(obj, names, prefix: str):
+    """Each `obj.name` must be one of the values of its field's `Literal[...]` annotation."""
+    hints = typing.get_type_hints(type(obj))
+    for name in names:
+        choices = typing.get_args(hints[name])
+        v = getattr(obj, name)
+        _require(v in choices, prefix + name,
+                 f"must be one of {', '.join(map(str, choices))}, got {v!r}")
 
 
 def _is_int(v) -> bool:
@@ -389,9 +391,8 @@ def validate(c: Config) -> None:
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")
-    for name in ("kl_where", "label_critic", "label_ood_value", "return_range",
-                 "aux_reward_where", "distance"):
-        _require_choice(r, name, "retrain.")
+    _require_choices(r, ("kl_where", "label_critic", "label_ood_value", "return_range",
+                         "aux_reward_where", "distance"), "retrain.")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
 
