@@ -32,9 +32,8 @@ import sys
 import tarfile
 import time
 
+from _results import METHODS
 from srlar_jax import cli
-
-METHODS = ("srlar", "sero", "sac", "aux_only", "kl_only")
 
 
 def jobs(tasks, methods, pi_pre: str) -> list[dict]:

@@ -20,7 +20,7 @@ from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
 Method = Literal["srlar", "aux_only", "kl_only", "sero", "sac"]
-METHODS = ("srlar", "aux_only", "kl_only", "sero", "sac")
+METHODS = typing.get_args(Method)
 
 
 class ConfigError(ValueError):
