@@ -196,7 +196,7 @@ class Config:
 
     env: str = "ant"
     """Task: one of ant, halfcheetah, hopper, walker2d."""
-    phase: Literal["train", "recover"] = "train"
+    phase: envs.Phase = "train"
     """train: the normal task, episodes end on leaving the training distribution.
     recover: spawn out of distribution, reward 0 while OOD."""
     num_envs: int = 2048

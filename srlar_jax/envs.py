@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import functools
 import pathlib
-from typing import Callable
+import typing
+from typing import Callable, Literal
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +37,8 @@ from srlar_jax.replay import Transition
 
 ASSETS = pathlib.Path(__file__).parent / "assets"
 TASKS = ("ant", "halfcheetah", "hopper", "walker2d")
-PHASES = ("train", "recover")
+Phase = Literal["train", "recover"]
+PHASES = typing.get_args(Phase)
 EPISODE_LENGTH = 1000
 
 
