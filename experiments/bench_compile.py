@@ -38,6 +38,7 @@ import jax
 
 from _variants import VARIANTS, variant_config, variant_trainer
 from srlar_jax import train
+from srlar_jax.config import SIZES
 
 
 def _compile_seconds(fn, args, repeats: int) -> float:
@@ -77,7 +78,7 @@ def bench_variant(name: str, args) -> dict:
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
-    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--variants", nargs="+", default=["train_sac", "srlar"], choices=VARIANTS)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--repeats", type=int, default=1)

@@ -25,14 +25,14 @@ import time
 import jax
 import numpy as np
 
-from srlar_jax import cli, config as config_lib, parallel, train
+from srlar_jax import cli, config as config_lib, envs, parallel, train
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
-    p.add_argument("--phase", default="train", choices=("train", "recover"))
-    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--phase", default="train", choices=envs.PHASES)
+    p.add_argument("--size", default="full", choices=config_lib.SIZES)
     p.add_argument("--devices", type=int, default=1)
     p.add_argument("--num-seeds", type=int, default=1)
     p.add_argument("--chunks", type=int, default=6, help="timed chunks per path")

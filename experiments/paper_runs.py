@@ -34,6 +34,7 @@ import time
 
 from _results import METHODS
 from srlar_jax import cli
+from srlar_jax.config import SIZES
 
 
 def jobs(tasks, methods, pi_pre: str) -> list[dict]:
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--pi-pre", choices=("shipped", "train"), default="shipped",
                    help="pi_pre of the non-SeRO methods: the shipped policy, or a training run")
-    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--budget", type=float, default=540, help="seconds this call may use")
     p.add_argument("--min-seconds", type=float, default=120,
                    help="do not start or continue a job with less time than this left")

@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 
 from _variants import VARIANTS, variant_config, variant_trainer
+from srlar_jax.config import SIZES
 
 STAGES = ("collect", "store", "sample", "update")
 
@@ -155,7 +156,7 @@ def table(results: dict) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
-    p.add_argument("--size", default="full", choices=("full", "demo"))
+    p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--variants", nargs="+", default=["train_sac", "kl_only", "srlar"],
                    choices=tuple(VARIANTS))
     p.add_argument("--iterations", type=int, default=400, help="iterations of the timed chunk")

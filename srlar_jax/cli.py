@@ -43,7 +43,7 @@ class Args:
     """Train SAC in the training phase (normal env) or the recovery phase of a task."""
 
     config: Annotated[Config, tyro.conf.arg(name="")]
-    size: Literal["auto", "full", "demo"] = "auto"
+    size: Literal["auto"] | config_lib.Size = "auto"
     """Preset size: full (GPU), demo (a CPU run of minutes) or auto (full iff a GPU/TPU is found)."""
     run_dir: Optional[str] = None
     """Where the run is written; default runs/<env>-<phase>-<time>."""
@@ -271,7 +271,7 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     pre = pre or _pre_parse(argv)
     if pre.env not in envs.TASKS:
         raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
-    if pre.size not in ("auto", "full", "demo"):
+    if pre.size not in ("auto", *config_lib.SIZES):
         raise UsageError(f"--size must be auto, full or demo, got {pre.size!r}")
     size = config_lib.detect_size() if pre.size == "auto" else pre.size
     try:

@@ -19,6 +19,7 @@ from srlar_jax import envs
 from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
+SIZES = typing.get_args(Size)
 Method = Literal["srlar", "aux_only", "kl_only", "sero", "sac"]
 METHODS = typing.get_args(Method)
 
@@ -437,7 +438,7 @@ def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str =
         raise ConfigError("env", f"unknown env {env!r}; known envs: {', '.join(envs.TASKS)}")
     if size == "auto":
         size = detect_size()
-    if size not in ("full", "demo"):
+    if size not in SIZES:
         raise ConfigError("size", f"must be auto, full or demo, got {size!r}")
     fields = dict(_FULL[env]) if size == "full" else dict(_DEMO)
     # Retraining loads pi_pre, so the networks keep the widths of the shipped policies.
