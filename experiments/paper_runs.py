@@ -5,11 +5,12 @@
         --budget 540 -- --num-seeds 5 --total-env-steps 5000000 --num-evals 10
     # the next call: the same command (on a machine still warm; runs/ must still be there)
 
-Jobs, in order, per task: the SeRO training phase (`--phase train --retrain.method sero`: its
-dropout pi_pre, needed by method sero; left out when sero is not asked for), then one
-retraining run per method. Retraining starts from the shipped pi_pre of the task (from the
-SeRO run's `pretrained/` for sero), or with `--pi-pre train` from a training-phase run this
-script makes first (`train-<task>`; all seeds in one program; the CLI keeps its best seed).
+Jobs, in order, per task: one retraining run per method, each from the task's shipped pi_pre
+(`srlar_jax/assets/pretrained/<task>`, and `<task>-sero`, SeRO's dropout-trained one, for
+sero). With `--pi-pre train` the pi_pre are trained first instead, all seeds in one program
+(the CLI keeps its best seed): `train-<task>` (the training phase) for the other methods and
+`train-<task>-sero` (`--phase train --retrain.method sero`; left out when sero is not asked
+for) for sero.
 
 For each job, in `--root`/`<job>`: a `summary.json` without `stopped_by_time_limit` means done
 (skipped); a `config.json` means started: continued with `--resume`; otherwise it starts. Each
@@ -42,12 +43,12 @@ def jobs(tasks, methods, pi_pre: str) -> list[dict]:
     for task in tasks:
         if pi_pre == "train":
             out.append({"name": f"train-{task}", "args": ["--env", task, "--phase", "train"]})
-        if "sero" in methods:
+        if pi_pre == "train" and "sero" in methods:
             out.append({"name": f"train-{task}-sero",
                         "args": ["--env", task, "--phase", "train", "--retrain.method", "sero"]})
         for m in methods:
-            pre = (f"train-{task}-sero" if m == "sero" else
-                   f"train-{task}" if pi_pre == "train" else None)
+            pre = (None if pi_pre == "shipped" else
+                   f"train-{task}-sero" if m == "sero" else f"train-{task}")
             out.append({"name": f"retrain-{task}-{m}", "pre": pre,
                         "args": ["--env", task, "--phase", "recover", "--retrain.method", m]})
     return out
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
                    choices=("ant", "halfcheetah", "walker2d", "hopper"))
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--pi-pre", choices=("shipped", "train"), default="shipped",
-                   help="pi_pre of the non-SeRO methods: the shipped policy, or a training run")
+                   help="pi_pre of every method: the shipped policies, or training runs made first")
     p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--budget", type=float, default=540, help="seconds this call may use")
     p.add_argument("--min-seconds", type=float, default=120,

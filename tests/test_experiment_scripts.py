@@ -86,3 +86,20 @@ def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
     # A third call finds nothing to do.
     p = _run("paper_runs.py", *base, "--budget", "900", env=env)
     assert p.returncode == 0 and "==" not in p.stdout
+
+
+def test_paper_runs_jobs_train_pi_pre_only_when_asked():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import paper_runs
+
+    shipped = paper_runs.jobs(["hopper"], ["srlar", "sero"], "shipped")
+    assert [(j["name"], j["pre"]) for j in shipped] == [
+        ("retrain-hopper-srlar", None), ("retrain-hopper-sero", None)]
+    trained = paper_runs.jobs(["hopper"], ["srlar", "sero"], "train")
+    assert [(j["name"], j.get("pre")) for j in trained] == [
+        ("train-hopper", None), ("train-hopper-sero", None),
+        ("retrain-hopper-srlar", "train-hopper"), ("retrain-hopper-sero", "train-hopper-sero")]
+    assert trained[1]["args"][-2:] == ["--retrain.method", "sero"]
+    # Without sero there is no SeRO training phase to wait for.
+    assert [j["name"] for j in paper_runs.jobs(["ant"], ["sac"], "train")] == [
+        "train-ant", "retrain-ant-sac"]
