@@ -43,9 +43,9 @@ def jobs(tasks, methods, pi_pre: str) -> list[dict]:
     for task in tasks:
         if pi_pre == "train":
             out.append({"name": f"train-{task}", "args": ["--env", task, "--phase", "train"]})
-        if pi_pre == "train" and "sero" in methods:
-            out.append({"name": f"train-{task}-sero",
-                        "args": ["--env", task, "--phase", "train", "--retrain.method", "sero"]})
+            if "sero" in methods:
+                out.append({"name": f"train-{task}-sero", "args": [
+                    "--env", task, "--phase", "train", "--retrain.method", "sero"]})
         for m in methods:
             pre = (None if pi_pre == "shipped" else
                    f"train-{task}-sero" if m == "sero" else f"train-{task}")

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))  # paper_runs, as test_experiment_reports does
 
 
 def _run(script, *args, timeout=900, env=None):
@@ -89,7 +90,6 @@ def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
 
 
 def test_paper_runs_jobs_train_pi_pre_only_when_asked():
-    sys.path.insert(0, str(ROOT / "experiments"))
     import paper_runs
 
     shipped = paper_runs.jobs(["hopper"], ["srlar", "sero"], "shipped")
