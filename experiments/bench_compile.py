@@ -84,6 +84,9 @@ def main():
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--out", default=None)
     a = p.parse_args()
+    # Fresh compiles only: a persistent cache named by $JAX_COMPILATION_CACHE_DIR (the test
+    # suite sets one) would turn them into cache loads.
+    jax.config.update("jax_enable_compilation_cache", False)
     dev = jax.devices()[0]
     print(f"compile times on {dev.device_kind} ({dev.platform}), {a.env} {a.size}", flush=True)
     rows = [bench_variant(v, a) for v in a.variants]

@@ -73,9 +73,10 @@ class Args:
     """Multi-host: the number of processes (hosts) of the job."""
     process_id: Optional[int] = None
     """Multi-host: this process's index; process 0 writes the run directory."""
-    compile_cache: str = "~/.cache/srlar_jax/xla"
+    compile_cache: str = os.environ.get("JAX_COMPILATION_CACHE_DIR") or "~/.cache/srlar_jax/xla"
     """JAX's persistent compilation cache: a rerun of the same config on the same machine loads
-    its compiled programs from here instead of compiling them again. "none" turns it off."""
+    its compiled programs from here instead of compiling them again. "none" turns it off.
+    Defaults to $JAX_COMPILATION_CACHE_DIR where that is set."""
     split_evaluation: bool = False
     """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
     after the training program, beside the first chunk: the first training step comes sooner.

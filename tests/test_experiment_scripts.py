@@ -9,6 +9,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))  # paper_runs, as test_experiment_reports does
 
@@ -18,6 +20,7 @@ def _run(script, *args, timeout=900, env=None):
                           capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
 
 
+@pytest.mark.slow  # 5-10 min on a 2-core CPU: `pytest -m slow`
 def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     out = tmp_path / "profile.json"
     p = _run("profile_step.py", "--env", "hopper", "--size", "demo", "--variants", "kl_only",
@@ -34,6 +37,7 @@ def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     assert "| srlar |" in res["table"]
 
 
+@pytest.mark.slow  # 5-10 min on a 2-core CPU: `pytest -m slow`
 def test_compile_bench_times_each_program(tmp_path):
     out = tmp_path / "compile.json"
     p = _run("bench_compile.py", "--env", "hopper", "--size", "demo", "--variants", "train_sac",
