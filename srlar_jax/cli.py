@@ -482,8 +482,11 @@ def _main(argv=None) -> int:
     if main_process:  # TensorBoard events beside the CSV: seed means, x = env steps per seed
         from tensorboardX import SummaryWriter
 
-        resume_step = (int(float(list(csv.DictReader(open(csv_path, newline="")))[-1]["env_steps"]))
-                       if resumed_csv else None)
+        # A resume from before the first checkpoint keeps the header and no rows (a kill
+        # between a chunk's row and its checkpoint): every event is then purged.
+        kept = list(csv.DictReader(open(csv_path, newline=""))) if resumed_csv else []
+        resume_step = (int(float(kept[-1]["env_steps"])) if kept
+                       else 0 if args.resume is not None else None)
         tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=resume_step, flush_secs=30)
     with open(csv_path if main_process else os.devnull, "a" if resumed_csv else "w",
               newline="") as f:

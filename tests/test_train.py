@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -342,6 +343,12 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
     r = _cli(*RESUME_RUN, "--batch-size", "16", "--resume", str(run))
     assert r.returncode == 2, r.stderr
     assert "batch_size (32 in the run, 16 now)" in r.stderr and "total_env_steps" in r.stderr
+    # A run killed after its first metrics row but before its first checkpoint: the resume
+    # starts again from chunk 0 with the header and no rows (it once failed on that).
+    shutil.rmtree(run / "checkpoints")
+    r = _cli(*RESUME_RUN, "--total-env-steps", "400", "--num-evals", "2", "--resume", str(run))
+    assert r.returncode == 0, r.stderr
+    assert [row["chunk"] for row in _data_rows(run / "metrics.csv")] == ["1", "2"]
 
 
 def test_memory_estimate_and_refusal_before_allocation(tmp_path):
