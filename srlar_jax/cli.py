@@ -192,18 +192,21 @@ def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
                          + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
 
 
-def _keep_csv_rows(path: pathlib.Path, chunks: int) -> None:
-    """Drops metrics rows of chunks after the checkpoint a resumed run continues from."""
+def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
+    """Drops metrics rows of chunks after the checkpoint a resumed run continues from, and
+    returns the rows kept (none where the run resumes from before its first checkpoint)."""
     if not path.exists():
-        return
+        return []
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
+    kept = [r for r in rows if int(r["chunk"]) <= chunks]
     out = io.StringIO()
     if rows:
         w = csv.DictWriter(out, fieldnames=list(rows[0]))
         w.writeheader()
-        w.writerows(r for r in rows if int(r["chunk"]) <= chunks)
+        w.writerows(kept)
     checkpoint.write_text(path, out.getvalue())
+    return kept
 
 
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
@@ -448,9 +451,9 @@ def _main(argv=None) -> int:
           f"training step at {t_first:.1f}s", flush=True)
 
     csv_path = run_dir / "metrics.csv"
-    writer = None
+    writer, kept_rows = None, []
     if args.resume is not None and main_process:
-        _keep_csv_rows(csv_path, start_chunk)
+        kept_rows = _keep_csv_rows(csv_path, start_chunk)
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
@@ -482,11 +485,11 @@ def _main(argv=None) -> int:
     if main_process:  # TensorBoard events beside the CSV: seed means, x = env steps per seed
         from tensorboardX import SummaryWriter
 
-        # A resume from before the first checkpoint keeps the header and no rows (a kill
-        # between a chunk's row and its checkpoint): every event is then purged.
-        kept = list(csv.DictReader(open(csv_path, newline=""))) if resumed_csv else []
-        resume_step = (int(float(kept[-1]["env_steps"])) if kept
-                       else 0 if args.resume is not None else None)
+        # A resume purges the events after its last kept row; with none kept (a kill between
+        # a chunk's row and the first checkpoint), all of them.
+        resume_step = None
+        if args.resume is not None:
+            resume_step = int(float(kept_rows[-1]["env_steps"])) if kept_rows else 0
         tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=resume_step, flush_secs=30)
     with open(csv_path if main_process else os.devnull, "a" if resumed_csv else "w",
               newline="") as f:

@@ -161,8 +161,8 @@ def test_transition_flags_the_ood_of_both_of_its_states():
 
 
 def test_time_limit_truncates_without_terminating():
-    # Three steps before the default limit (1000), so that the step is the program the test
-    # above compiled (a shorter episode_length would be another compile).
+    # Three steps before the default limit (1000), so that the step is the program the
+    # termination test compiled (a shorter episode_length would be another compile).
     env = envs.make("ant", "train")
     s = jax.jit(env.reset)(jax.random.PRNGKey(0))
     s = s.replace(info={**s.info, "steps": s.info["steps"] + (env.episode_length - 3)})

@@ -20,7 +20,7 @@ def _run(script, *args, timeout=900, env=None):
                           capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
 
 
-@pytest.mark.slow  # 5-10 min on a 2-core CPU: `pytest -m slow`
+@pytest.mark.slow  # 5-12 min on a 2-core CPU: `pytest -m slow`
 def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     out = tmp_path / "profile.json"
     p = _run("profile_step.py", "--env", "hopper", "--size", "demo", "--variants", "kl_only",
@@ -37,7 +37,7 @@ def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     assert "| srlar |" in res["table"]
 
 
-@pytest.mark.slow  # 5-10 min on a 2-core CPU: `pytest -m slow`
+@pytest.mark.slow  # 5-12 min on a 2-core CPU: `pytest -m slow`
 def test_compile_bench_times_each_program(tmp_path):
     out = tmp_path / "compile.json"
     p = _run("bench_compile.py", "--env", "hopper", "--size", "demo", "--variants", "train_sac",

@@ -11,14 +11,8 @@ import pytest
 
 from srlar_jax import config as config_lib
 
-def _with_devices(n: int) -> dict:
-    """The environment with n host CPU devices, keeping the XLA flags already set (conftest)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    return {**os.environ, "PYTHONUNBUFFERED": "1",
-            "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={n}".strip()}
-
-
-FOUR = _with_devices(4)
+FOUR = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "PYTHONUNBUFFERED": "1"}
 TINY = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "8",
         "--total-env-steps", "600", "--min-replay-size", "64", "--num-evals", "3",
         "--episode-length", "30", "--num-eval-envs", "4", "--batch-size", "32",
@@ -166,7 +160,7 @@ def test_cli_runs_as_two_processes_of_two_devices(tmp_path):
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
     run = tmp_path / "run"
-    two = _with_devices(2)
+    two = {**FOUR, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     procs = [subprocess.Popen(
         [sys.executable, "-c", _LAGGING_CLI, *TINY, "--devices", "4", "--coordinator",
          f"localhost:{port}", "--num-processes", "2", "--process-id", str(i), "--run-dir", str(run)],
