@@ -13,7 +13,11 @@ from srlar_jax import cli, config as config_lib, train
 
 VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
             "kl_only": ("recover", "kl_only"), "srlar": ("recover", "srlar"),
-            "aux_only": ("recover", "aux_only"), "sero": ("recover", "sero")}
+            "aux_only": ("recover", "aux_only"), "sero": ("recover", "sero"),
+            "srlar_enc_once": ("recover", "srlar")}
+# Retraining fields a variant changes beyond its method, from its config: srlar_enc_once steps
+# the encoder once an iteration (retrain.encoder_update_every = grad_updates_per_iteration).
+RETRAIN_CHANGES = {"srlar_enc_once": lambda c: {"encoder_update_every": c.grad_updates_per_iteration}}
 
 
 def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Config:
@@ -21,8 +25,12 @@ def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Conf
     and the top-level config fields in `changes`."""
     phase, method = VARIANTS[name]
     base = config_lib.preset(env, size, phase)
-    return dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, method=method),
-                               **changes)
+    cfg = dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, method=method),
+                              **changes)
+    if name in RETRAIN_CHANGES:
+        cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(
+            cfg.retrain, **RETRAIN_CHANGES[name](cfg)))
+    return cfg
 
 
 def variant_trainer(cfg: config_lib.Config) -> train.Trainer:

@@ -354,7 +354,7 @@ def summarize_brax(records: list[dict]) -> dict:
 # 2b. Our SAC trainer.
 
 
-def our_config(args, num_seeds: int, method: str = "sac"):
+def our_config(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1):
     """Our trainer at the benchmark's settings: the training phase (method "sac") or SRL-AR
     retraining (method "srlar": phase recover from the shipped pi_pre, same SAC settings)."""
     from srlar_jax import config as config_lib
@@ -366,7 +366,8 @@ def our_config(args, num_seeds: int, method: str = "sac"):
     base = config_lib.preset("ant", "full", phase=phase)
     return config_lib.preset(
         "ant", "full", phase=phase, num_envs=args.sac_num_envs, num_seeds=num_seeds,
-        retrain=dataclasses.replace(base.retrain, method=method),
+        retrain=dataclasses.replace(base.retrain, method=method,
+                                    encoder_update_every=encoder_update_every),
         batch_size=args.sac_batch, grad_updates_per_iteration=args.grad_updates,
         total_env_steps=args.sac_steps, min_replay_size=args.min_replay_size,
         buffer_size=args.max_replay_size, num_evals=max(args.num_evals - 1, 1),
@@ -376,10 +377,10 @@ def our_config(args, num_seeds: int, method: str = "sac"):
                       policy_hidden=tuple(args.hidden), critic_hidden=tuple(args.hidden)))
 
 
-def bench_our_sac(args, num_seeds: int, method: str = "sac") -> dict:
+def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1) -> dict:
     from srlar_jax import cli, train as train_lib
 
-    cfg = our_config(args, num_seeds, method)
+    cfg = our_config(args, num_seeds, method, encoder_update_every)
     t0 = time.perf_counter()
     initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
@@ -415,7 +416,8 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac") -> dict:
         steps0 = chunks[0]["env_steps"] - cfg.prefill_iterations * cfg.steps_per_iteration
         steady = steps0 * num_seeds / chunks[0]["seconds"]
     del rs
-    return {"num_seeds": num_seeds, "method": method, "config": dataclasses.asdict(cfg),
+    return {"num_seeds": num_seeds, "method": method,
+            "encoder_update_every": encoder_update_every, "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t3 - t2,
             "time_to_first_step": t3 - t0, "total_seconds": total,
             "steady_env_steps_per_second": steady,
@@ -463,6 +465,8 @@ def sac_table(brax: dict | None, ours: list[dict]) -> str:
     for r in ours:
         what = ("srlar_jax SAC" if r.get("method", "sac") == "sac"
                 else f"srlar_jax {r['method']} retraining")
+        if r.get("encoder_update_every", 1) != 1:
+            what += f" (encoder every {r['encoder_update_every']} updates)"
         if "error" in r:
             lines.append(f"| {what}, {r['num_seeds']} seed(s) | failed: "
                          f"{r['error'][:60]} | | | | |")
@@ -524,6 +528,10 @@ def parse_args(argv=None):
     g.add_argument("--srlar-seeds", type=int, nargs="*", default=[],
                    help="Numbers of vmapped seeds our SRL-AR retraining (phase recover from the "
                         "shipped Ant pi_pre, same settings) is timed with; none by default.")
+    g.add_argument("--srlar-encoder-update-every", type=int, nargs="+", default=[1],
+                   help="retrain.encoder_update_every of the SRL-AR runs: each value is timed "
+                        "at each of --srlar-seeds (1: the encoder steps on every SAC update; "
+                        "--grad-updates: once an iteration).")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     return p.parse_args(argv)
@@ -570,19 +578,21 @@ def main(argv=None) -> int:
         release_memory()
         result["memory"]["after_brax_sac"] = memory_snapshot()
         save()
-    runs = ([("sac", n) for n in args.seeds] if not args.skip_our_sac else []) + [
-        ("srlar", n) for n in args.srlar_seeds]
-    for method, n in runs:
-        log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, {n} seed(s)")
+    runs = ([("sac", n, 1) for n in args.seeds] if not args.skip_our_sac else []) + [
+        ("srlar", n, k) for n in args.srlar_seeds for k in args.srlar_encoder_update_every]
+    for method, n, k in runs:
+        log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, {n} seed(s)"
+            + (f", encoder stepping every {k} updates" if k != 1 else ""))
         try:
-            r = bench_our_sac(args, n, method)
+            r = bench_our_sac(args, n, method, k)
         except Exception as e:
-            r = {"num_seeds": n, "method": method, "error": f"{type(e).__name__}: {e}",
-                 "traceback": traceback.format_exc()}
+            r = {"num_seeds": n, "method": method, "encoder_update_every": k,
+                 "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
             log(f"  FAILED: {r['traceback']}")
         ours_res.append(r)
         release_memory()
-        result["memory"][f"after_our_{method}_{n}_seeds"] = memory_snapshot()
+        result["memory"][f"after_our_{method}_{n}_seeds" + (f"_enc{k}" if k != 1 else "")] = \
+            memory_snapshot()
         result["our_sac"] = ours_res
         save()
 

@@ -15,9 +15,9 @@ a call, slow for the large pytree of MJX states, is not counted), per repetition
 - store: `stages.store`, return labels (srlar), normaliser update and the buffer insert
   (the buffer donated, as in the loop);
 - sample: `stages.sample`, the iteration's grad_updates_per_iteration batches;
-- update: grad_updates_per_iteration `stages.update` steps in a `lax.scan` on those batches
+- update: `stages.updates`, the iteration's grad_updates_per_iteration steps on those batches
   (SAC; with kl_only its KL term; with srlar also the anchor sampling, aux reward and the
-  encoder step);
+  encoder step, every `retrain.encoder_update_every`-th step);
 - iteration: a whole `run_chunk` of --iterations iterations minus one `evaluate` (timed apart),
   divided by --iterations: what the loop really spends, the stages fused. The difference is
   only meaningful when the chunk's iterations outweigh the evaluation (on one H100 an Ant
@@ -113,10 +113,7 @@ def profile_variant(name: str, args) -> dict:
     batches = jax.jit(st.sample)(rs.buffer, keys(10_001))
 
     def sgd(c, batches, key):
-        def body(c, xs):
-            s, r, _ = st.update(*c, *xs)
-            return (s, r), None
-        return jax.lax.scan(body, c, (batches, jax.random.split(key, g)))[0]
+        return st.updates(*c, batches, key)[0]
 
     t, (sac_state, rstate) = per_rep(sgd, (rs.sac, rs.retrain), batches)
     ms["update"] = 1e3 * t
@@ -176,18 +173,23 @@ def main(argv=None):
         result["variants"][name] = profile_variant(name, a)
         a.out.write_text(json.dumps(result, indent=2))  # after each, so a cut run keeps its part
     v = result["variants"]
-    if "srlar" in v and "kl_only" in v:
-        enc_upd = v["srlar"]["ms"]["update"] - v["kl_only"]["ms"]["update"]
-        enc_iter = v["srlar"]["ms"]["iteration"] - v["kl_only"]["ms"]["iteration"]
-        result["encoder_and_aux"] = {
-            "update_ms": round(enc_upd, 3), "iteration_ms": round(enc_iter, 3),
-            "share_of_srlar_iteration_from_stages": round(enc_upd / v["srlar"]["ms"]["iteration"], 4),
-            "share_of_srlar_iteration_from_iterations": round(enc_iter / v["srlar"]["ms"]["iteration"], 4)}
+    # The encoder and aux reward's cost in srlar (and in srlar_enc_once, its encoder stepping
+    # once an iteration): the variant minus kl_only, their only difference.
+    for name, field in (("srlar", "encoder_and_aux"), ("srlar_enc_once", "encoder_and_aux_srlar_enc_once")):
+        if name in v and "kl_only" in v:
+            enc_upd = v[name]["ms"]["update"] - v["kl_only"]["ms"]["update"]
+            enc_iter = v[name]["ms"]["iteration"] - v["kl_only"]["ms"]["iteration"]
+            it = v[name]["ms"]["iteration"]
+            result[field] = {
+                "update_ms": round(enc_upd, 3), "iteration_ms": round(enc_iter, 3),
+                "share_of_srlar_iteration_from_stages": round(enc_upd / it, 4),
+                "share_of_srlar_iteration_from_iterations": round(enc_iter / it, 4)}
     result["table"] = table(v)
     a.out.write_text(json.dumps(result, indent=2))
     print(result["table"])
-    if "encoder_and_aux" in result:
-        print("encoder + aux reward:", result["encoder_and_aux"])
+    for field in ("encoder_and_aux", "encoder_and_aux_srlar_enc_once"):
+        if field in result:
+            print(f"{field}:", result[field])
 
 
 if __name__ == "__main__":

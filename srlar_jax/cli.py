@@ -177,12 +177,26 @@ def run_is_complete(run_dir: pathlib.Path) -> bool:
     return summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit")
 
 
+def _with_defaults(saved: dict, defaults: dict) -> dict:
+    """`saved` (an asdict'ed config from a run's config.json) with the fields it lacks, ones
+    added to Config after the run was made, at their defaults: a new field's default keeps
+    the behaviour from before it existed, so such a run resumes."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
 def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
     if not (run_dir / "config.json").exists():
         raise UsageError(f"--resume {run_dir}: no run there (no config.json)")
     if run_is_complete(run_dir):
         raise UsageError(f"--resume {run_dir}: the run is complete (summary.json exists)")
-    saved = json.loads((run_dir / "config.json").read_text())["config"]
+    saved = _with_defaults(json.loads((run_dir / "config.json").read_text())["config"],
+                           dataclasses.asdict(Config()))
     # A run may resume on another number of devices (the buffer is re-laid out).
     diff = _config_diff({k: v for k, v in saved.items() if k not in _LAYOUT_FIELDS},
                         {k: v for k, v in dataclasses.asdict(cfg).items()

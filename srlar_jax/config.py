@@ -169,6 +169,13 @@ class RetrainConfig:
     """dis of Eq. 1 and 2."""
     encoder_learning_rate: float = 3e-4
     """Adam learning rate of the encoder phi and the discriminator w."""
+    encoder_update_every: int = 1
+    """The encoder and discriminator take one Adam step on Eq. 1 every this many SAC updates
+    (the first of each group of an iteration's grad_updates_per_iteration, which it must
+    divide); r_aux is computed on every update, with the encoder as it stands. 1 (default):
+    a step on every update, as DESIGN.md builds it; the paper does not say how often. Larger
+    values trade encoder steps for speed (issue 6: the encoder and aux reward took a third of
+    an srlar iteration on an H100, experiments/results/2026-12-13-profile/)."""
     embed_dim: int = 32
     """Size of the L2-normalised embedding phi(s, a)."""
     encoder_hidden: tuple[int, ...] = (256, 256)
@@ -377,8 +384,12 @@ def validate(c: Config) -> None:
              "is set by the trainer from retrain.kl_start_update; leave it at 0")
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
-    _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps"),
-                  "retrain.")
+    _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps",
+                      "encoder_update_every"), "retrain.")
+    _require(c.grad_updates_per_iteration % r.encoder_update_every == 0,
+             "retrain.encoder_update_every",
+             f"must divide grad_updates_per_iteration ({c.grad_updates_per_iteration}), "
+             f"got {r.encoder_update_every}")
     _require(_is_int(r.kl_start_update) and r.kl_start_update >= 0, "retrain.kl_start_update",
              f"must be an integer >= 0, got {r.kl_start_update!r}")
     _require(_is_int(r.num_positive_bins) and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",

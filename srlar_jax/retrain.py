@@ -183,11 +183,38 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         phi = encoder.apply(params["encoder"], normalize(sac_state, obs), action)
         return aux_of(sac_state, rstate, params, batch, _pool_bins(rstate, batch), phi, key)[0]
 
-    def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key):
+    def _aux_metrics(r_aux, applies, batch_bins, anchors, rng):
+        return {"retrain/aux_reward": jnp.mean(r_aux),
+                "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
+                "retrain/positive_fraction": jnp.mean(abstraction.is_positive(batch_bins, K, P)),
+                # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
+                "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
+                # The running range the K bins split, and B+'s lower edge: one extreme
+                # label stretches the range and moves rows across that edge.
+                "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
+                "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P)}
+
+    def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key,
+               train_encoder: bool = True):
         """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
-        the encoder on Eq. 1."""
+        the encoder on Eq. 1. With `train_encoder` False (a Python bool: the step of
+        `retrain.encoder_update_every` that is not the first of its group) the encoder and
+        the discriminator are left as they are and r_aux comes from a forward pass alone."""
         metrics = {}
-        if r.uses_aux_reward:
+        if r.uses_aux_reward and not train_encoder:
+            # The keys of the step that trains the encoder: the same batch gets the same
+            # anchors and r_aux either way, and SAC the same key.
+            k_anchor, _, _, key = jax.random.split(key, 4)
+            rng = rstate.return_range
+            b = batch.obs.shape[0]
+            pool_bins = _pool_bins(rstate, batch)
+            params = rstate.encoder_params
+            phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs), batch.action)
+            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi, k_anchor)
+            applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
+            batch = batch.replace(reward=batch.reward + applies * r_aux)
+            metrics = _aux_metrics(r_aux, applies, pool_bins[-b:], anchors, rng)
+        elif r.uses_aux_reward:
             k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
             params, rng, aset = rstate.encoder_params, rstate.return_range, rstate.anchor_set
             b = batch.obs.shape[0]
@@ -214,15 +241,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
             rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
                                     encoder_opt_state=opt_state)
-            metrics = {"retrain/aux_reward": jnp.mean(r_aux),
-                       "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
-                       "retrain/positive_fraction": jnp.mean(e_pos[:b]),
-                       # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
-                       "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
-                       # The running range the K bins split, and B+'s lower edge: one extreme
-                       # label stretches the range and moves rows across that edge.
-                       "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
-                       "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
+            metrics = {**_aux_metrics(r_aux, applies, pool_bins[-b:], anchors, rng),
                        "encoder/loss": enc_loss, **enc_m}
         kl_states = None
         if sac.config.kl_beta > 0 and sac.config.kl_where == "anchor_set":

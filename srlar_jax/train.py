@@ -71,6 +71,7 @@ class Stages(NamedTuple):
     store: Callable  # (sac_state, rstate, sstate, buf, trs, key) -> (sac_state, rstate, sstate, buf)
     sample: Callable  # (buf, key) -> grad_updates_per_iteration batches, stacked
     update: Callable  # (sac_state, rstate, batch, key) -> (sac_state, rstate, metrics): one step
+    updates: Callable  # (sac_state, rstate, batches, key) -> ((sac_state, rstate), metrics): an iteration's
 
 
 class Trainer(NamedTuple):
@@ -217,15 +218,42 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
         return sac_state, rstate, sstate, buffer.add(buf, trs)
 
-    def sgd_step(carry, xs):
+    def sgd_step(carry, xs, train_encoder=True):
         (sac_state, rstate), (batch, key) = carry, xs
         if recover:
-            sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key)
+            sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key, train_encoder)
         else:
             sac_state, m = sac.update(sac_state, batch, key)
         if use_sero and recover:
             m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
         return (sac_state, rstate), m
+
+    every = config.retrain.encoder_update_every if recover and config.retrain.uses_aux_reward else 1
+
+    def updates(sac_state, rstate, batches, key):
+        """The iteration's grad_updates_per_iteration steps on `batches` (stacked), the encoder
+        stepping on the first of every `retrain.encoder_update_every`; returns the new states
+        and each metric averaged over the steps that report it."""
+        g = config.grad_updates_per_iteration
+        keys = jax.random.split(key, g)
+        if every == 1:
+            carry, m = jax.lax.scan(sgd_step, (sac_state, rstate), (batches, keys))
+            return carry, jax.tree.map(jnp.mean, m)
+
+        def group(carry, xs):
+            head, tail = jax.tree.map(lambda x: x[0], xs), jax.tree.map(lambda x: x[1:], xs)
+            carry, m_head = sgd_step(carry, head)
+            carry, m_tail = jax.lax.scan(lambda c, x: sgd_step(c, x, train_encoder=False),
+                                         carry, tail)
+            # Every step reports SAC's and r_aux's metrics; only the head, the encoder's.
+            m = {k: (v + jnp.sum(m_tail[k], axis=0)) / every if k in m_tail else v
+                 for k, v in m_head.items()}
+            return carry, m
+
+        grouped = jax.tree.map(lambda x: x.reshape(g // every, every, *x.shape[1:]),
+                               (batches, keys))
+        carry, m = jax.lax.scan(group, (sac_state, rstate), grouped)
+        return carry, jax.tree.map(jnp.mean, m)
 
     def init(key) -> RunState:
         """Fresh networks and envs, and a buffer prefilled with random-action transitions."""
@@ -316,12 +344,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                k_store)
         batches = sample(buf, k_sample)
-        (sac_state, rstate), step_metrics = jax.lax.scan(
-            sgd_step, (sac_state, rstate),
-            (batches, jax.random.split(k_upd, config.grad_updates_per_iteration)))
+        (sac_state, rstate), step_metrics = updates(sac_state, rstate, batches, k_upd)
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
-        return (rs, start), (jax.tree.map(jnp.mean, step_metrics), fin)
+        return (rs, start), (step_metrics, fin)
 
     def train_chunk(rs: RunState) -> tuple[RunState, dict, jax.Array]:
         """`run_chunk` without its evaluation: `iterations_per_chunk` iterations; returns the
@@ -375,7 +401,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     stages = Stages(
         lambda sac_state, env_state, episodes, start, key: collect(
             sac_state, env_state, episodes, start, key, random_actions=False)[:4],
-        store, sample, update)
+        store, sample, update, updates)
     return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages,
                    train_chunk, evaluate_chunk)
 

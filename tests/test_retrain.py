@@ -117,7 +117,9 @@ def test_recover_phase_needs_pi_pre():
                                          ("kl_start_update", -1), ("kl_start_update", 1.5),
                                          ("label_critic", "target"),
                                          ("label_ood_value", "none"),
-                                         ("return_range", "quantile")])
+                                         ("return_range", "quantile"),
+                                         ("encoder_update_every", 0),
+                                         ("encoder_update_every", 3)])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
@@ -350,3 +352,64 @@ def test_aux_rewards_of_a_batch_are_what_the_step_adds_to_its_reward():
     np.testing.assert_allclose(float(m["retrain/aux_reward"]), r_aux.mean(), rtol=1e-5)
     np.testing.assert_allclose(float(m["retrain/aux_reward_applied"]),
                                (r_aux * np.asarray(ood)).mean(), rtol=1e-5)
+
+
+def test_a_step_without_the_encoder_is_the_step_with_it_less_the_encoder_update():
+    # retrain.encoder_update_every's light steps: the same r_aux and SAC update as the full
+    # step on the same batch and key (both read the encoder before the step), the encoder and
+    # its optimiser left as they were.
+    from srlar_jax import retrain
+
+    cfg, env, sac = _srlar_parts()
+    k = jax.random.split(jax.random.PRNGKey(3), 8)
+    saved = retrain.AnchorSet(jax.random.normal(k[0], (64, env.observation_size)),
+                              jax.random.uniform(k[1], (64, env.action_size), minval=-1, maxval=1),
+                              jnp.linspace(0.0, 100.0, 64))
+    state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=state.policy_params)
+    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
+    rstate = retrainer.init(state, jax.random.PRNGKey(2))
+    b = cfg.batch_size
+    z, ood = jnp.zeros(b), (jnp.arange(b) % 2).astype(jnp.float32)
+    batch = Transition(jax.random.normal(k[2], (b, env.observation_size)),
+                       jax.random.uniform(k[3], (b, env.action_size), minval=-1, maxval=1), z,
+                       jax.random.normal(k[4], (b, env.observation_size)), z, z, ood,
+                       jax.random.uniform(k[5], (b,), minval=0.0, maxval=100.0), z, ood)
+    key = jax.random.PRNGKey(5)
+    full_s, full_r, full_m = retrainer.update(state, rstate, batch, key)
+    light_s, light_r, light_m = retrainer.update(state, rstate, batch, key, train_encoder=False)
+    assert set(light_m) == {k for k in full_m if not k.startswith("encoder/")}
+    assert float(light_m["retrain/aux_reward"]) > 0
+    for name, v in light_m.items():
+        np.testing.assert_allclose(v, full_m[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    jax.tree.map(lambda a, c: np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6),
+                 light_s.policy_params, full_s.policy_params)
+    jax.tree.map(np.testing.assert_array_equal, light_r.encoder_params, rstate.encoder_params)
+    jax.tree.map(np.testing.assert_array_equal, light_r.encoder_opt_state, rstate.encoder_opt_state)
+    assert any(not np.array_equal(a, c) for a, c in zip(
+        jax.tree.leaves(full_r.encoder_params), jax.tree.leaves(rstate.encoder_params)))
+
+
+def test_encoder_update_every_steps_the_encoder_on_the_first_of_each_group():
+    # An iteration's updates (Trainer.stages.updates) with encoder_update_every=2 of 4 updates
+    # against a Python loop over the retraining step: full, light, full, light, same keys.
+    cfg = _tiny("srlar")
+    cfg = dataclasses.replace(cfg, grad_updates_per_iteration=4, retrain=dataclasses.replace(
+        cfg.retrain, encoder_update_every=2))
+    trainer = train.make_trainer(cfg, _pi_pre(cfg))
+    rs = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    batches = jax.jit(trainer.stages.sample)(rs.buffer, jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    (got_s, got_r), got_m = jax.jit(trainer.stages.updates)(rs.sac, rs.retrain, batches, key)
+
+    step = jax.jit(trainer.retrainer.update, static_argnums=4)
+    s, r, ms = rs.sac, rs.retrain, []
+    for i, k in enumerate(jax.random.split(key, 4)):
+        s, r, m = step(s, r, jax.tree.map(lambda x: x[i], batches), k, i % 2 == 0)
+        ms.append(m)
+    for a, c in zip(jax.tree.leaves((got_s, got_r)), jax.tree.leaves((s, r))):
+        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6)
+    for name, v in got_m.items():
+        per_step = [m[name] for m in ms if name in m]
+        assert len(per_step) == (2 if name.startswith("encoder/") else 4), name
+        np.testing.assert_allclose(v, np.mean(per_step), rtol=1e-5, atol=1e-6, err_msg=name)

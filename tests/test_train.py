@@ -351,6 +351,22 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
     assert [row["chunk"] for row in _data_rows(run / "metrics.csv")] == ["1", "2"]
 
 
+def test_a_run_from_before_a_config_field_existed_resumes_at_its_default(tmp_path):
+    # A field added to Config later (here retrain.encoder_update_every) is missing from older
+    # runs' config.json: at its default it is no difference, at another value it is one.
+    from srlar_jax import cli
+
+    cfg = config_lib.preset("hopper", "demo", "recover")
+    saved = dataclasses.asdict(cfg)
+    del saved["retrain"]["encoder_update_every"]
+    (tmp_path / "config.json").write_text(json.dumps({"config": saved}))
+    cli._check_resume(tmp_path, cfg)
+    changed = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
+                                                                   encoder_update_every=2))
+    with pytest.raises(cli.UsageError, match=r"retrain\.encoder_update_every \(1 in the run"):
+        cli._check_resume(tmp_path, changed)
+
+
 def test_memory_estimate_and_refusal_before_allocation(tmp_path):
     cfg = config_lib.preset("hopper", "demo")
     est = train.memory_estimate(cfg)
