@@ -396,7 +396,9 @@ def test_encoder_update_every_steps_the_encoder_on_the_first_of_each_group():
     cfg = _tiny("srlar")
     cfg = dataclasses.replace(cfg, grad_updates_per_iteration=4, retrain=dataclasses.replace(
         cfg.retrain, encoder_update_every=2))
-    trainer = train.make_trainer(cfg, _pi_pre(cfg))
+    # pi_pre as test_reset_temperature_starts_at_init_alpha[False] loads it: init's program
+    # does not depend on the updates, so it comes from the compilation cache.
+    trainer = train.make_trainer(cfg, {**_pi_pre(cfg), "log_alpha": np.log(np.float32(0.05))})
     rs = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     batches = jax.jit(trainer.stages.sample)(rs.buffer, jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
