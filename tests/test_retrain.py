@@ -320,15 +320,15 @@ def test_reset_temperature_starts_at_init_alpha(reset):
     jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
 
 
-def test_aux_rewards_of_a_batch_are_what_the_step_adds_to_its_reward():
-    # `Retrainer.aux_rewards` (r_aux of any rows, for probes) on the batch's own rows, with the
-    # anchor key the step draws, gives the r_aux the step logs; and the step adds it only
-    # where the next state is OOD (retrain.aux_reward_where "ood").
+def _srlar_step_inputs(seed):
+    """A tiny srlar retrainer on a random anchor set (returns 0..100), fresh SAC networks as
+    pi_pre, and a random batch whose odd rows are OOD: (retrainer, sac state, retrain state,
+    batch, ood)."""
     from srlar_jax import retrain
 
     cfg, env, sac = _srlar_parts()
     m_rows = 64
-    k = jax.random.split(jax.random.PRNGKey(7), 8)
+    k = jax.random.split(jax.random.PRNGKey(seed), 8)
     saved = retrain.AnchorSet(jax.random.normal(k[0], (m_rows, env.observation_size)),
                               jax.random.uniform(k[1], (m_rows, env.action_size), minval=-1, maxval=1),
                               jnp.linspace(0.0, 100.0, m_rows))
@@ -343,6 +343,14 @@ def test_aux_rewards_of_a_batch_are_what_the_step_adds_to_its_reward():
                        jax.random.uniform(k[3], (b, env.action_size), minval=-1, maxval=1), z,
                        jax.random.normal(k[4], (b, env.observation_size)), z, z, ood,
                        jax.random.uniform(k[5], (b,), minval=0.0, maxval=100.0), z, ood)
+    return retrainer, state, rstate, batch, ood
+
+
+def test_aux_rewards_of_a_batch_are_what_the_step_adds_to_its_reward():
+    # `Retrainer.aux_rewards` (r_aux of any rows, for probes) on the batch's own rows, with the
+    # anchor key the step draws, gives the r_aux the step logs; and the step adds it only
+    # where the next state is OOD (retrain.aux_reward_where "ood").
+    retrainer, state, rstate, batch, ood = _srlar_step_inputs(7)
     key = jax.random.PRNGKey(4)
     _, _, m = retrainer.update(state, rstate, batch, key)
     k_anchor = jax.random.split(key, 4)[0]
@@ -358,23 +366,7 @@ def test_a_step_without_the_encoder_is_the_step_with_it_less_the_encoder_update(
     # retrain.encoder_update_every's light steps: the same r_aux and SAC update as the full
     # step on the same batch and key (both read the encoder before the step), the encoder and
     # its optimiser left as they were.
-    from srlar_jax import retrain
-
-    cfg, env, sac = _srlar_parts()
-    k = jax.random.split(jax.random.PRNGKey(3), 8)
-    saved = retrain.AnchorSet(jax.random.normal(k[0], (64, env.observation_size)),
-                              jax.random.uniform(k[1], (64, env.action_size), minval=-1, maxval=1),
-                              jnp.linspace(0.0, 100.0, 64))
-    state = sac.init(jax.random.PRNGKey(0))
-    state = state.replace(reference_policy_params=state.policy_params)
-    retrainer = retrain.make_retrainer(cfg, env, sac, saved)
-    rstate = retrainer.init(state, jax.random.PRNGKey(2))
-    b = cfg.batch_size
-    z, ood = jnp.zeros(b), (jnp.arange(b) % 2).astype(jnp.float32)
-    batch = Transition(jax.random.normal(k[2], (b, env.observation_size)),
-                       jax.random.uniform(k[3], (b, env.action_size), minval=-1, maxval=1), z,
-                       jax.random.normal(k[4], (b, env.observation_size)), z, z, ood,
-                       jax.random.uniform(k[5], (b,), minval=0.0, maxval=100.0), z, ood)
+    retrainer, state, rstate, batch, _ = _srlar_step_inputs(3)
     key = jax.random.PRNGKey(5)
     full_s, full_r, full_m = retrainer.update(state, rstate, batch, key)
     light_s, light_r, light_m = retrainer.update(state, rstate, batch, key, train_encoder=False)
