@@ -183,66 +183,59 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         phi = encoder.apply(params["encoder"], normalize(sac_state, obs), action)
         return aux_of(sac_state, rstate, params, batch, _pool_bins(rstate, batch), phi, key)[0]
 
-    def _aux_metrics(r_aux, applies, batch_bins, anchors, rng):
-        return {"retrain/aux_reward": jnp.mean(r_aux),
-                "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
-                "retrain/positive_fraction": jnp.mean(abstraction.is_positive(batch_bins, K, P)),
-                # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
-                "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
-                # The running range the K bins split, and B+'s lower edge: one extreme
-                # label stretches the range and moves rows across that edge.
-                "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
-                "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P)}
-
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key,
                train_encoder: bool = True):
         """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
         the encoder on Eq. 1. With `train_encoder` False (a Python bool: the step of
         `retrain.encoder_update_every` that is not the first of its group) the encoder and
-        the discriminator are left as they are and r_aux comes from a forward pass alone."""
+        the discriminator are left as they are and r_aux comes from a forward pass alone;
+        the keys are drawn as with it, so the same batch gets the same anchors and r_aux."""
         metrics = {}
-        if r.uses_aux_reward and not train_encoder:
-            # The keys of the step that trains the encoder: the same batch gets the same
-            # anchors and r_aux either way, and SAC the same key.
-            k_anchor, _, _, key = jax.random.split(key, 4)
-            rng = rstate.return_range
-            b = batch.obs.shape[0]
-            pool_bins = _pool_bins(rstate, batch)
-            params = rstate.encoder_params
-            phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs), batch.action)
-            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi, k_anchor)
-            applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
-            batch = batch.replace(reward=batch.reward + applies * r_aux)
-            metrics = _aux_metrics(r_aux, applies, pool_bins[-b:], anchors, rng)
-        elif r.uses_aux_reward:
+        if r.uses_aux_reward:
             k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
             params, rng, aset = rstate.encoder_params, rstate.return_range, rstate.anchor_set
             b = batch.obs.shape[0]
             pool_bins = _pool_bins(rstate, batch)
 
-            # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows: without
-            # the anchors, early retraining batches (all OOD, return ~0) hold no B+ pair. The
-            # rows are encoded once; their first b embeddings, phi(s, a) of the batch under the
-            # encoder before this step, also give r_aux below.
-            rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
-            e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
-            e_act = jnp.concatenate([batch.action, aset.action[rows]])
-            e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
-            e_pos = abstraction.is_positive(e_bins, K, P)
-            perm = jax.random.permutation(k_pair, 2 * b)
-            (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(contrastive_loss, has_aux=True)(
-                params, e_obs, e_act, perm, e_bins, e_pos)
+            if train_encoder:
+                # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows:
+                # without the anchors, early retraining batches (all OOD, return ~0) hold no
+                # B+ pair. The rows are encoded once; their first b embeddings, phi(s, a) of
+                # the batch under the encoder before this step, also give r_aux below.
+                rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
+                e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
+                e_act = jnp.concatenate([batch.action, aset.action[rows]])
+                e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
+                e_pos = abstraction.is_positive(e_bins, K, P)
+                perm = jax.random.permutation(k_pair, 2 * b)
+                (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(
+                    contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos)
+                phi = e_phi[:b]
+                updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
+                rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
+                                        encoder_opt_state=opt_state)
+                enc_metrics = {"encoder/loss": enc_loss, **enc_m}
+            else:
+                enc_metrics = {}
+                phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs),
+                                    batch.action)
 
-            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=e_phi[:b],
+            # r_aux from the encoder before this step (`params`).
+            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=phi,
                                     key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
-
-            updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
-            rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
-                                    encoder_opt_state=opt_state)
-            metrics = {**_aux_metrics(r_aux, applies, pool_bins[-b:], anchors, rng),
-                       "encoder/loss": enc_loss, **enc_m}
+            metrics = {
+                "retrain/aux_reward": jnp.mean(r_aux),
+                "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
+                "retrain/positive_fraction": jnp.mean(abstraction.is_positive(pool_bins[-b:], K, P)),
+                # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
+                "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
+                # The running range the K bins split, and B+'s lower edge: one extreme
+                # label stretches the range and moves rows across that edge.
+                "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
+                "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
+                **enc_metrics}
         kl_states = None
         if sac.config.kl_beta > 0 and sac.config.kl_where == "anchor_set":
             # Eq. 3 over pi_pre's own normal-env states: batch_size rows of the anchor set.
