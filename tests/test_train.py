@@ -181,15 +181,19 @@ def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
     assert cli._git_revision(pkg) == head + "-dirty"
 
 
+# The CLI tests' training run: hopper at the demo size, 4 envs, 48 iterations a chunk. The
+# chunk's program depends on the iterations a chunk, so the runs below keep 48 (6 chunks of
+# 1200 env steps, or 2 of 448) and compile it once, into the session's compilation cache.
+CLI_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+           "--min-replay-size", "64", "--episode-length", "30", "--num-eval-envs", "2",
+           "--batch-size", "32"]
+TWO_CHUNKS = ["--total-env-steps", "448", "--num-evals", "2"]
+
+
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     run = tmp_path / "run"
-    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
-             "--total-env-steps", "400",
-             "--min-replay-size", "64", "--num-evals", "2", "--episode-length", "30",
-             "--num-eval-envs", "2", "--batch-size", "32", "--run-dir", str(run),
-             "--policy-every", "1", "--compile-cache", str(tmp_path / "xla"))
+    r = _cli(*CLI_RUN, *TWO_CHUNKS, "--run-dir", str(run), "--policy-every", "1")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert any((tmp_path / "xla").iterdir())  # the compiled programs, for the next run
     assert "size demo (chosen with --size)" in r.stdout
     assert "[chunk 2/2]" in r.stdout and "steps/s" in r.stdout
     cfg = json.loads((run / "config.json").read_text())
@@ -198,13 +202,13 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     assert [int(r["chunk"]) for r in rows] == [1, 2]
     assert "eval/return" in rows[0] and "env_steps" in rows[0]
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["env_steps_per_seed"] >= 400
+    assert summary["env_steps_per_seed"] >= 448
     assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
     # --policy-every 1: the SAC state after each chunk; the last one is the final policy/.
     assert sorted(p.name for p in (run / "policies").iterdir()) == ["chunk_00001", "chunk_00002"]
     assert checkpoint.saved_shapes(run / "policies" / "chunk_00001") == checkpoint.saved_shapes(
         run / "policy")
-    cfg_obj = config_lib.preset("hopper", "demo", phase="train", num_envs=4, total_env_steps=400,
+    cfg_obj = config_lib.preset("hopper", "demo", phase="train", num_envs=4, total_env_steps=448,
                                 min_replay_size=64, num_evals=2, episode_length=30,
                                 num_eval_envs=2, batch_size=32)
     target = _saved_sac_target(cfg_obj)
@@ -219,6 +223,27 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     # TensorBoard events beside the CSV, one scalar per metric per chunk.
     events = list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert len(events) == 1 and b"eval/return" in events[0].read_bytes()
+
+
+def test_compile_cache_is_where_jax_stores_the_programs(tmp_path):
+    # --compile-cache's directory is the one JAX's persistent cache writes (the CLI tests run
+    # with the session's cache, conftest.py); "none" leaves the cache off.
+    code = ("import sys, jax, jax.numpy as jnp\n"
+            "from srlar_jax import cli\n"
+            "cli.enable_compile_cache(sys.argv[1])\n"
+            "print('DIR', jax.config.jax_compilation_cache_dir)\n"
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0)\n"
+            "jax.jit(lambda x: jnp.sin(x) * 2)(jnp.ones(3)).block_until_ready()\n")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    cache = tmp_path / "new" / "xla"
+    r = subprocess.run([sys.executable, "-c", code, str(cache)], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"DIR {cache}" in r.stdout and any(cache.iterdir())
+    r = subprocess.run([sys.executable, "-c", code, "none"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "DIR None" in r.stdout
 
 
 def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
@@ -252,10 +277,7 @@ def test_cli_stops_on_non_finite_values_and_keeps_the_last_good_checkpoint(tmp_p
     assert float(rows[0]["nonfinite/networks"]) == 1.0
 
 
-RESUME_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
-              "--total-env-steps", "1200", "--min-replay-size", "64", "--num-evals", "6",
-              "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32",
-              "--policy-every", "2"]
+RESUME_RUN = [*CLI_RUN, "--total-env-steps", "1200", "--num-evals", "6", "--policy-every", "2"]
 
 
 def _data_rows(path):
@@ -274,13 +296,13 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
 
     # The same run, killed with SIGKILL at random moments after its first rows appear (in a
-    # chunk, in a checkpoint write, ...) and resumed each time until it completes. It runs with
-    # the chunk's evaluation compiled apart (--split-evaluation), the unbroken run without:
-    # the two paths give the same figures too.
+    # chunk, in a checkpoint write, ...) and resumed each time until it completes. (Its
+    # programs are the unbroken run's, from the compilation cache. The chunk's evaluation
+    # compiled apart gives the same figures: test_chunk_in_two_programs_equals_the_chunk, and
+    # test_parallel resumes the CLI with --split-evaluation.)
     run, rng = tmp_path / "killed", random.Random(0)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    split = ["--split-evaluation"]
-    args = [*RESUME_RUN, *split, "--run-dir", str(run)]
+    args = [*RESUME_RUN, "--run-dir", str(run)]
     kills, log = 0, tmp_path / "launches.log"
     while True:
         with open(log, "a") as out:
@@ -296,7 +318,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
             proc.kill()
             proc.wait()
             kills += 1
-            args = [*RESUME_RUN, *split, "--resume", str(run)]
+            args = [*RESUME_RUN, "--resume", str(run)]
             continue
         assert proc.wait() == 0, log.read_text()[-3000:]
         break
@@ -304,7 +326,6 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     # Resumes continued from checkpoints (a restart from scratch would also match the unbroken
     # run, and prove nothing).
     assert "resuming from" in log.read_text()
-    assert json.loads((run / "summary.json").read_text())["evaluate_compile_seconds"] > 0
 
     a, b = _data_rows(unbroken / "metrics.csv"), _data_rows(run / "metrics.csv")
     assert [r["chunk"] for r in b] == [str(c) for c in range(1, 7)]  # none lost or repeated
@@ -335,7 +356,7 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
     (run).mkdir()
     r = _cli(*RESUME_RUN, "--resume", str(run))
     assert r.returncode == 2 and "no run there" in r.stderr
-    r = _cli(*RESUME_RUN, "--total-env-steps", "400", "--num-evals", "2", "--run-dir", str(run))
+    r = _cli(*RESUME_RUN, *TWO_CHUNKS, "--run-dir", str(run))
     assert r.returncode == 0, r.stderr
     r = _cli(*RESUME_RUN, "--resume", str(run))
     assert r.returncode == 2 and "the run is complete" in r.stderr
@@ -346,7 +367,7 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
     # A run killed after its first metrics row but before its first checkpoint: the resume
     # starts again from chunk 0 with the header and no rows (it once failed on that).
     shutil.rmtree(run / "checkpoints")
-    r = _cli(*RESUME_RUN, "--total-env-steps", "400", "--num-evals", "2", "--resume", str(run))
+    r = _cli(*RESUME_RUN, *TWO_CHUNKS, "--resume", str(run))
     assert r.returncode == 0, r.stderr
     assert [row["chunk"] for row in _data_rows(run / "metrics.csv")] == ["1", "2"]
 
