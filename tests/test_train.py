@@ -190,6 +190,13 @@ CLI_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs"
 TWO_CHUNKS = ["--total-env-steps", "448", "--num-evals", "2"]
 
 
+def _cli_config(total_env_steps, num_evals):
+    """The Config the CLI builds from CLI_RUN with these two flags."""
+    return config_lib.preset("hopper", "demo", phase="train", num_envs=4, min_replay_size=64,
+                             episode_length=30, num_eval_envs=2, batch_size=32,
+                             total_env_steps=total_env_steps, num_evals=num_evals)
+
+
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     run = tmp_path / "run"
     r = _cli(*CLI_RUN, *TWO_CHUNKS, "--run-dir", str(run), "--policy-every", "1")
@@ -208,9 +215,9 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     assert sorted(p.name for p in (run / "policies").iterdir()) == ["chunk_00001", "chunk_00002"]
     assert checkpoint.saved_shapes(run / "policies" / "chunk_00001") == checkpoint.saved_shapes(
         run / "policy")
-    cfg_obj = config_lib.preset("hopper", "demo", phase="train", num_envs=4, total_env_steps=448,
-                                min_replay_size=64, num_evals=2, episode_length=30,
-                                num_eval_envs=2, batch_size=32)
+    cfg_obj = _cli_config(448, 2)
+    # TWO_CHUNKS keeps the resume run's chunk (CLI_RUN's note): one program for both.
+    assert cfg_obj.iterations_per_chunk == _cli_config(1200, 6).iterations_per_chunk == 48
     target = _saved_sac_target(cfg_obj)
     first, last, final = (checkpoint.restore_pytree(d, target) for d in (
         run / "policies" / "chunk_00001", run / "policies" / "chunk_00002", run / "policy"))
@@ -336,9 +343,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     pa, pb = (checkpoint.saved_shapes(d / "policy") for d in (unbroken, run))
     assert pa == pb
     from srlar_jax import cli
-    cfg = config_lib.preset("hopper", "demo", num_envs=4, total_env_steps=1200, min_replay_size=64,
-                            num_evals=6, episode_length=30, num_eval_envs=2, batch_size=32)
-    target = _saved_sac_target(cfg)
+    target = _saved_sac_target(_cli_config(1200, 6))
     sa, sb = (checkpoint.restore_pytree(d / "policy", target) for d in (unbroken, run))
     jax.tree.map(np.testing.assert_array_equal, sa, sb)
     assert cli.committed_checkpoints(run / "checkpoints")
