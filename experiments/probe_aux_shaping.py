@@ -68,9 +68,9 @@ TABLE_GROUPS = ("1-1", "2-5", "6-20", "51-100", "never returned", "0 (the first 
 
 def table(paths) -> str:
     """The median r_aux of each group, as Markdown, from the probe's JSON files."""
-    lines = ["| file | retrain changes | updates | " + " | ".join(TABLE_GROUPS)
+    lines = ["| file | retrain changes | updates | encoder steps | " + " | ".join(TABLE_GROUPS)
              + " | Spearman (r_aux, nearness) |",
-             "|---|---|---:|" + "---:|" * len(TABLE_GROUPS) + "---:|"]
+             "|---|---|---:|---:|" + "---:|" * len(TABLE_GROUPS) + "---:|"]
     for path in paths:
         with open(path) as f:
             d = json.load(f)
@@ -78,9 +78,11 @@ def table(paths) -> str:
             cells = [f"{row['groups'][g]['median']:.3f}" if g in row["groups"] else "-"
                      for g in TABLE_GROUPS]
             changes = d.get("retrain_changes", []) + (
-                [f"unroll_length={d['unroll_length']}"] if d.get("unroll_length", 1) != 1 else [])
+                [f"unroll_length={d['unroll_length']}"] if d.get("unroll_length", 1) != 1 else []) + (
+                ["as iterations"] if d.get("as_iterations") else [])
+            every = d["retrain"].get("encoder_update_every", 1) if d.get("as_iterations") else 1
             lines.append(f"| {os.path.basename(path)} | {' '.join(changes) or '-'} "
-                         f"| {row['updates']} | " + " | ".join(cells)
+                         f"| {row['updates']} | {row['updates'] // every} | " + " | ".join(cells)
                          + f" | {row['spearman_r_aux_vs_nearness']:.3f} |")
     return "\n".join(lines)
 
@@ -104,6 +106,11 @@ def main():
                         "longer chunks give multi-step labels")
     p.add_argument("--retrain", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="retrain config fields to change, e.g. lambda2=0 distance=cosine")
+    p.add_argument("--as-iterations", action="store_true",
+                   help="run the updates as the trainer's iterations (`Trainer.stages.updates`: "
+                        "grad_updates_per_iteration updates each, the encoder stepping on the "
+                        "first of every retrain.encoder_update_every) instead of one "
+                        "`stages.update` at a time; needed for encoder_update_every > 1")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args()
     if args.table:
@@ -128,6 +135,13 @@ def main():
         batch_size=args.batch_size, unroll_length=unroll,
         total_env_steps=args.min_replay_size + 4 * args.num_envs * unroll)
     config_lib.validate(cfg)
+    g = cfg.grad_updates_per_iteration
+    if cfg.retrain.encoder_update_every > 1 and not args.as_iterations:
+        p.error("retrain.encoder_update_every > 1 acts only in the trainer's iterations: "
+                "add --as-iterations")
+    if args.as_iterations and any(n % g for n in args.updates):
+        p.error(f"--as-iterations: every --updates value must be a multiple of "
+                f"grad_updates_per_iteration ({g})")
     nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     env_probe = trainer.env  # the recovery env
@@ -167,6 +181,15 @@ def main():
             batch = jax.tree.map(lambda x: x[0], trainer.stages.sample(rs.buffer, k_s))
             sac_state, rstate, m = trainer.stages.update(rs.sac, rs.retrain, batch, k_u)
             return rs.replace(sac=sac_state, retrain=rstate), m
+
+        def iteration(rs, k):  # g updates on g batches, as in a run's iteration
+            k_s, k_u = jax.random.split(k)
+            batches = trainer.stages.sample(rs.buffer, k_s)
+            (sac_state, rstate), m = trainer.stages.updates(rs.sac, rs.retrain, batches, k_u)
+            return rs.replace(sac=sac_state, retrain=rstate), m
+
+        if args.as_iterations:
+            return jax.lax.scan(iteration, rs, jax.random.split(key, n // g))
         return jax.lax.scan(one, rs, jax.random.split(key, n))
 
     @jax.jit
@@ -194,6 +217,7 @@ def main():
            "probe_steps": args.probe_steps, "hold": args.hold, "unroll_length": cfg.unroll_length,
            "probe_returned": int((first < args.probe_steps).sum()),
            "device": str(jax.devices()[0].device_kind), "retrain_changes": args.retrain,
+           "as_iterations": args.as_iterations, "grad_updates_per_iteration": g,
            "retrain": dataclasses.asdict(cfg.retrain),
            "scores": []}
     # The prefill's return labels (Z of Eq. 1's bins): their spread, and the share at or above
