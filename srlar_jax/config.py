@@ -176,8 +176,8 @@ class RetrainConfig:
     a step on every update, as DESIGN.md builds it; the paper does not say how often. Larger
     values trade encoder steps for speed (issue 6: the encoder and aux reward took a third of
     an srlar iteration on an H100, experiments/results/2026-12-13-profile/). On a CPU Ant
-    probe the abstraction tracks encoder steps, not SAC updates, so k delays it k-fold
-    (experiments/results/2026-12-17-encoder-update-every/)."""
+    probe the abstraction tracked encoder steps, not SAC updates: k = 8 (the only k > 1
+    measured) delayed it 8-fold (experiments/results/2026-12-17-encoder-update-every/)."""
     embed_dim: int = 32
     """Size of the L2-normalised embedding phi(s, a)."""
     encoder_hidden: tuple[int, ...] = (256, 256)
