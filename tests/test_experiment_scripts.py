@@ -63,19 +63,24 @@ def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
 
     root, out = tmp_path / "runs", tmp_path / "out"
     env = {**os.environ, "OUT": str(out)}
+    # Tiny jobs (the flags after "--" go to every job): the queue's logic, not the runs, is
+    # under test. Two chunks each; the shipped pi_pre fixes the networks at 256x256.
+    tiny = ["--", "--num-envs", "4", "--min-replay-size", "64", "--episode-length", "30",
+            "--num-eval-envs", "2", "--batch-size", "32", "--total-env-steps", "448",
+            "--num-evals", "2"]
     base = ["--tasks", "hopper", "--methods", "sac", "kl_only", "--size", "demo", "--root",
             str(root)]
     # A 1 s budget: the first job runs one chunk and stops at its time limit; the second is
     # not started. Exit 3: jobs remain.
-    p = _run("paper_runs.py", *base, "--budget", "1", "--min-seconds", "0", env=env)
+    p = _run("paper_runs.py", *base, "--budget", "1", "--min-seconds", "0", *tiny, env=env)
     assert p.returncode == 3, p.stdout + p.stderr
     status = json.loads((root / "status.json").read_text())
     assert status["retrain-hopper-sac"] == "started"
     assert status["retrain-hopper-kl_only"].startswith("new: not continued")
     first = json.loads((root / "retrain-hopper-sac" / "summary.json").read_text())
-    assert first["stopped_by_time_limit"] and first["chunks_completed"] < 3
+    assert first["stopped_by_time_limit"] and first["chunks_completed"] < 2
     # The next call resumes the first job and runs the second: the queue is done.
-    p = _run("paper_runs.py", *base, "--budget", "900", env=env)
+    p = _run("paper_runs.py", *base, "--budget", "900", *tiny, env=env)
     assert p.returncode == 0, p.stdout + p.stderr
     assert json.loads((root / "status.json").read_text()) == {
         "retrain-hopper-sac": "done", "retrain-hopper-kl_only": "done"}
@@ -89,7 +94,7 @@ def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
     assert "retrain-hopper-sac/metrics.csv" in names
     assert not any("checkpoints" in n for n in names)
     # A third call finds nothing to do.
-    p = _run("paper_runs.py", *base, "--budget", "900", env=env)
+    p = _run("paper_runs.py", *base, "--budget", "900", *tiny, env=env)
     assert p.returncode == 0 and "==" not in p.stdout
 
 
