@@ -102,7 +102,7 @@ def main(argv=None) -> int:
             status[job["name"]] = f"waiting for {pre}"
             continue
         if left < a.min_seconds:
-            status[job["name"]] = f"{st}: not continued ({left:.0f}s left)"
+            status[job["name"]] = f"{st}: not continued ({max(left, 0):.0f}s left)"
             continue
         cmd = [sys.executable, "-m", "srlar_jax.train", *job["args"], "--size", a.size,
                "--time-limit", f"{max(left, 1):.0f}", "--checkpoint-every", str(a.checkpoint_every),

@@ -4,10 +4,13 @@ the paper-runs queue picks up where the last call stopped."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import subprocess
 import sys
+import time
+import types
 
 import pytest
 
@@ -57,45 +60,145 @@ def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
 
 
-def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path):
-    import os
+class _StandInCLI:
+    """`python -m srlar_jax.train` for the queue's tests, in-process and without training: it
+    parses each command with the CLI's own parser (so every flag the queue writes must be one
+    the CLI takes, and the config valid), refuses a resume as the CLI does (`cli._check_resume`:
+    no run there, a complete run, a changed config), and keeps the run directory's contract
+    (config.json at the start; per chunk a checkpoint and a metrics row; summary.json at the
+    end, `stopped_by_time_limit` when --time-limit stops it after one chunk). The CLI itself,
+    its time limit and its resume, are tested in test_train.py; here the queue's logic is."""
+
+    CHUNKS = 2
+
+    def __init__(self, fail=()):
+        self.calls, self.fail = [], set(fail)
+
+    def run(self, cmd, stdout=None, stderr=None):
+        from srlar_jax import cli
+
+        assert cmd[:3] == [sys.executable, "-m", "srlar_jax.train"], cmd
+        self.calls.append((pathlib.Path(cmd[-1]).name, cmd[3:]))
+        try:
+            return subprocess.CompletedProcess(cmd, self._train(cmd[3:]))
+        except cli.UsageError as e:  # as cli.main reports it
+            print(f"error: {e}", file=stdout, flush=True)
+            return subprocess.CompletedProcess(cmd, 2)
+
+    def _train(self, argv):
+        from srlar_jax import checkpoint, cli
+
+        args, _ = cli.parse(argv)
+        cfg, run = args.config, pathlib.Path(args.resume or args.run_dir)
+        if run.name in self.fail:
+            raise cli.UsageError("a failing job")
+        if args.resume is not None:
+            cli._check_resume(run, cfg)
+            done = len(cli.committed_checkpoints(run / "checkpoints"))
+        else:
+            assert not run.exists(), f"{run} started twice"
+            checkpoint.write_json(run / "config.json", {"config": dataclasses.asdict(cfg)})
+            done = 0
+        stopped = args.time_limit is not None and args.time_limit < 2
+        todo = 1 if stopped else self.CHUNKS - done
+        for c in range(done + 1, done + todo + 1):
+            (run / "checkpoints" / f"chunk_{c:05d}").mkdir(parents=True)
+            with open(run / "metrics.csv", "a") as f:
+                f.write(f"{c}\n")
+        if stopped:
+            time.sleep(args.time_limit)  # the CLI runs until its time limit
+        checkpoint.write_json(run / "summary.json", {
+            "stopped_by_time_limit": done + todo < self.CHUNKS, "chunks_completed": done + todo})
+        return 0
+
+
+def _queue(monkeypatch, tmp_path, fake, *args):
+    import paper_runs
+
+    monkeypatch.setattr(paper_runs, "subprocess", types.SimpleNamespace(
+        run=fake.run, STDOUT=subprocess.STDOUT))
+    monkeypatch.setenv("OUT", str(tmp_path / "out"))
+    return paper_runs.main(["--root", str(tmp_path / "runs"), *args])
+
+
+def _status(tmp_path):
+    return json.loads((tmp_path / "runs" / "status.json").read_text())
+
+
+def test_paper_runs_queue_continues_where_the_last_call_stopped(tmp_path, monkeypatch, capsys):
     import tarfile
 
-    root, out = tmp_path / "runs", tmp_path / "out"
-    env = {**os.environ, "OUT": str(out)}
-    # Tiny jobs (the flags after "--" go to every job): the queue's logic, not the runs, is
-    # under test. Two chunks each; the shipped pi_pre fixes the networks at 256x256.
-    tiny = ["--", "--num-envs", "4", "--min-replay-size", "64", "--episode-length", "30",
-            "--num-eval-envs", "2", "--batch-size", "32", "--total-env-steps", "448",
-            "--num-evals", "2"]
-    base = ["--tasks", "hopper", "--methods", "sac", "kl_only", "--size", "demo", "--root",
-            str(root)]
+    fake, root = _StandInCLI(), tmp_path / "runs"
+    extra = ["--", "--num-envs", "4", "--total-env-steps", "448"]  # to every job
+    base = ["--tasks", "hopper", "--methods", "sac", "kl_only", "--size", "demo"]
     # A 1 s budget: the first job runs one chunk and stops at its time limit; the second is
     # not started. Exit 3: jobs remain.
-    p = _run("paper_runs.py", *base, "--budget", "1", "--min-seconds", "0", *tiny, env=env)
-    assert p.returncode == 3, p.stdout + p.stderr
-    status = json.loads((root / "status.json").read_text())
+    assert _queue(monkeypatch, tmp_path, fake, *base, "--budget", "1", "--min-seconds", "0",
+                  *extra) == 3
+    status = _status(tmp_path)
     assert status["retrain-hopper-sac"] == "started"
     assert status["retrain-hopper-kl_only"].startswith("new: not continued")
+    ((name, argv),) = fake.calls
+    assert name == "retrain-hopper-sac" and "--run-dir" in argv
+    assert argv[argv.index("--time-limit") + 1] == "1" and argv[-6:-2] == extra[1:]
+    assert argv[argv.index("--retrain.method") + 1] == "sac"
     first = json.loads((root / "retrain-hopper-sac" / "summary.json").read_text())
-    assert first["stopped_by_time_limit"] and first["chunks_completed"] < 2
-    # The next call resumes the first job and runs the second: the queue is done.
-    p = _run("paper_runs.py", *base, "--budget", "900", *tiny, env=env)
-    assert p.returncode == 0, p.stdout + p.stderr
-    assert json.loads((root / "status.json").read_text()) == {
-        "retrain-hopper-sac": "done", "retrain-hopper-kl_only": "done"}
+    assert first == {"stopped_by_time_limit": True, "chunks_completed": 1}
+    # A call with other flags after "--": the CLI refuses to resume a changed config (exit 2),
+    # and the queue stops there (exit 1), the run left as it was.
+    assert _queue(monkeypatch, tmp_path, fake, *base, "--budget", "900", "--", "--num-envs",
+                  "8", "--total-env-steps", "448") == 1
+    assert _status(tmp_path)["retrain-hopper-sac"] == (
+        "started: exit 2 (see retrain-hopper-sac.log)")
+    assert "the config differs from the run's: num_envs" in (
+        root / "retrain-hopper-sac.log").read_text()
+    assert len(fake.calls) == 2
+    # The next call, with the first call's flags, resumes the first job and runs the second:
+    # the queue is done.
+    assert _queue(monkeypatch, tmp_path, fake, *base, "--budget", "900", *extra) == 0
+    assert _status(tmp_path) == {"retrain-hopper-sac": "done", "retrain-hopper-kl_only": "done"}
+    assert [(n, "--resume" in a) for n, a in fake.calls[2:]] == [
+        ("retrain-hopper-sac", True), ("retrain-hopper-kl_only", False)]
+    out = capsys.readouterr().out
+    assert "== retrain-hopper-sac (continued" in out and "== retrain-hopper-kl_only (started" in out
     done = json.loads((root / "retrain-hopper-sac" / "summary.json").read_text())
-    assert not done["stopped_by_time_limit"]
-    assert done["chunks_completed"] > first["chunks_completed"]
-    assert "== retrain-hopper-sac (continued" in p.stdout
-    assert "== retrain-hopper-kl_only (started" in p.stdout
-    with tarfile.open(out / "retrain-hopper-sac.tar.gz") as tar:
+    assert done == {"stopped_by_time_limit": False, "chunks_completed": 2}
+    with tarfile.open(tmp_path / "out" / "retrain-hopper-sac.tar.gz") as tar:
         names = tar.getnames()
-    assert "retrain-hopper-sac/metrics.csv" in names
+    assert {"retrain-hopper-sac/metrics.csv", "retrain-hopper-sac/paper_runs.log"} <= set(names)
     assert not any("checkpoints" in n for n in names)
-    # A third call finds nothing to do.
-    p = _run("paper_runs.py", *base, "--budget", "900", *tiny, env=env)
-    assert p.returncode == 0 and "==" not in p.stdout
+    assert not list((tmp_path / "out").glob(".*.part"))  # no half-written tarball left
+    # A last call finds nothing to do.
+    assert _queue(monkeypatch, tmp_path, fake, *base, "--budget", "900", *extra) == 0
+    assert len(fake.calls) == 4 and "==" not in capsys.readouterr().out
+
+
+def test_paper_runs_queue_waits_for_pi_pre_and_stops_at_a_failing_job(tmp_path, monkeypatch):
+    # --pi-pre train: the retraining jobs wait for their training phase, and get its pi_pre.
+    fake = _StandInCLI()
+    base = ["--tasks", "hopper", "--methods", "srlar", "sero", "--size", "demo", "--pi-pre",
+            "train"]
+    assert _queue(monkeypatch, tmp_path, fake, *base, "--budget", "1", "--min-seconds", "0") == 3
+    assert _status(tmp_path) == {
+        "train-hopper": "started", "train-hopper-sero": "new: not continued (0s left)",
+        "retrain-hopper-srlar": "waiting for train-hopper",
+        "retrain-hopper-sero": "waiting for train-hopper-sero"}
+    assert _queue(monkeypatch, tmp_path, fake, *base) == 0
+    runs = tmp_path / "runs"
+    pre = {n: a[a.index("--retrain.pretrained") + 1] for n, a in fake.calls
+           if "--retrain.pretrained" in a}
+    assert pre == {"retrain-hopper-srlar": str(runs / "train-hopper" / "pretrained"),
+                   "retrain-hopper-sero": str(runs / "train-hopper-sero" / "pretrained")}
+    # A job that fails stops the queue (later calls would repeat the failure): exit 1, and
+    # the jobs after it are not reached.
+    fail = _StandInCLI(fail={"retrain-hopper-sac"})
+    other = tmp_path / "other"
+    other.mkdir()
+    assert _queue(monkeypatch, other, fail, "--tasks", "hopper", "--methods", "sac", "kl_only",
+                  "--size", "demo") == 1
+    assert _status(other) == {"retrain-hopper-sac": "new: exit 2 (see retrain-hopper-sac.log)",
+                              "retrain-hopper-kl_only": "not reached"}
+    assert "a failing job" in (other / "runs" / "retrain-hopper-sac.log").read_text()
 
 
 def test_paper_runs_jobs_train_pi_pre_only_when_asked():
