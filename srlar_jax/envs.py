@@ -173,6 +173,28 @@ class RecoveryEnv(PipelineEnv):
         raise NotImplementedError
 
     # --- shared machinery ---
+    def pipeline_init(self, q, qd, act=None, ctrl=None) -> base.State:
+        return self._physics("pipeline_init")(q, qd, act, ctrl)
+
+    def pipeline_step(self, pipeline_state, action) -> base.State:
+        return self._physics("pipeline_step")(pipeline_state, action)
+
+    def _physics(self, name: str) -> Callable:
+        """Brax's `name` (the MJX physics) under a jit of this env's own. A trainer's program
+        calls the physics from several places (prefill, collection, evaluation, the anchor
+        rollout: each its own vmap and scan), and tracing MJX takes seconds each time on a CPU;
+        the jit traces it once per argument shape and every call site reuses that trace (XLA
+        inlines the call, so the compiled program computes the same: bitwise, and on the CPU
+        a retraining program's trace took 0.66x the time and its trace + compile 0.90x,
+        experiments/results/2026-12-18-trace-once). The physics reads `self.sys` when first
+        traced: build a new env for another model."""
+        jits = self.__dict__.get("_physics_jits")
+        if jits is None or jits["owner"] is not self:  # none yet, or copied from another env
+            jits = self.__dict__["_physics_jits"] = {"owner": self}
+        if name not in jits:
+            jits[name] = jax.jit(functools.partial(getattr(PipelineEnv, name), self))
+        return jits[name]
+
     @property
     def observation_size(self) -> int:
         """Observation length, from the shapes of a traced reset (Brax's property runs a reset

@@ -196,3 +196,29 @@ def test_register_adds_a_task_everywhere_and_refuses_duplicates():
     assert cfg.env == "strict_hopper_test"
     with pytest.raises(envs.UnknownEnvError, match="strict_hopper_test"):
         envs.make("nope")
+
+
+def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypatch):
+    # RecoveryEnv._physics: Brax's physics under a jit of the env's own, so a program that
+    # steps the env from several places (other scans, other batch sizes) traces MJX once.
+    from brax.envs.base import PipelineEnv
+
+    brax_step, traced = PipelineEnv.pipeline_step, []
+    monkeypatch.setattr(PipelineEnv, "pipeline_step",
+                        lambda self, ps, a: traced.append(a.shape) or brax_step(self, ps, a))
+    env = envs.make("hopper", "recover", 10)
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    action = jax.random.uniform(jax.random.PRNGKey(1), (3, env.action_size), minval=-1, maxval=1)
+
+    def roll(s, n):
+        return jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, action), None), s, None, n)[0]
+
+    jax.eval_shape(lambda s: roll(roll(s, 2), 3), state)
+    jax.eval_shape(lambda s: jax.vmap(env.step)(s, action[:2]),
+                   jax.tree.map(lambda x: x[:2], state))
+    assert traced == [(env.action_size,)]  # one trace, of one env's step
+    # The same numbers as Brax's physics called directly.
+    ours = jax.jit(jax.vmap(env.pipeline_step))(state.pipeline_state, action)
+    theirs = jax.jit(jax.vmap(functools.partial(brax_step, env)))(state.pipeline_state, action)
+    for a, b in ((ours.q, theirs.q), (ours.qd, theirs.qd), (ours.x.pos, theirs.x.pos)):
+        np.testing.assert_array_equal(a, b)
