@@ -1,0 +1,189 @@
+"""How often does each task's flipped spawn return to the training distribution by chance, and
+does pi_pre? (CPU, MJX; issue 5: which tasks give a retraining learner returns to learn from.)
+
+For each task's recovery env (`envs.make(task, "recover")`: spawned out of distribution) it
+rolls N envs for T steps with, in turn:
+
+- ``random-kN``: uniform actions in [-1, 1], each held for N control steps (the retraining
+  prefill holds them for `Config.prefill_action_repeat` = 5);
+- ``pi_pre``: the shipped training-phase policy (`srlar_jax/assets/pretrained/<task>`),
+  deterministic (tanh of its mean).
+
+An episode ends as the recovery env ends it: when the agent is out of distribution again after
+a return (`info["termination"]`; nothing ends it before a return), or at T. Per policy it
+prints: the fraction of episodes that return (`info["returned"]` ever 1), the median first
+return step among them, the fraction of returned episodes still in distribution at T (stayed
+up), and the mean episode return with the reward zeroed in OOD states (the env's recovery
+reward, the paper's score), counted until the episode ends.
+
+With `--native-cheetah N` it also rolls N HalfCheetah episodes per hold in native MuJoCo
+(the env's own `mj_model` and solver options, its spawn with velocity noise 0.1, 5 physics
+steps per control step, NumPy random actions), and reports how close each came to a return:
+the smallest |root pitch| it reached (a return needs <= 90 degrees). A check of the MJX
+figure that does not go through MJX.
+
+    python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
+        [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srlar_jax import checkpoint, envs, sac as sac_lib
+
+
+def rollout(env, act, n: int, steps: int, seed: int = 0):
+    """Roll `n` envs for `steps` steps with `act(obs, key, t) -> action` (`key`: the episode's,
+    the same at every step); per-env arrays."""
+
+    def one(key):
+        k0, key = jax.random.split(key)
+        s = env.reset(k0)
+
+        def body(carry, t):
+            s, alive, ret, first = carry
+            s = env.step(s, act(s.obs, key, t))
+            ret = ret + alive * s.reward
+            returned = s.info["returned"] > 0
+            first = jnp.where((first < 0) & returned, t + 1, first)
+            alive = alive * (1.0 - s.info["termination"])
+            return (s, alive, ret, first), None
+
+        init = (s, jnp.ones(()), jnp.zeros(()), jnp.where(s.info["returned"] > 0, 0, -1))
+        (s, alive, ret, first), _ = jax.lax.scan(body, init, jnp.arange(steps))
+        # still up at the end: never ended after a return and in distribution at the last step
+        up = (alive > 0) & (s.metrics["ood"] < 0.5) & (first >= 0)
+        return {"first_return_step": first, "return": ret, "up_at_end": up}
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(keys))
+
+
+def random_policy(action_size: int, hold: int):
+    def act(obs, key, t):
+        # one draw per block of `hold` steps
+        k = jax.random.fold_in(key, t // hold)
+        return jax.random.uniform(k, (action_size,), minval=-1.0, maxval=1.0)
+
+    return act
+
+
+def summarize(r: dict, seconds: float) -> dict:
+    first = r["first_return_step"]
+    ret_mask = first >= 0
+    return {
+        "episodes": int(first.size),
+        "returned_fraction": float(ret_mask.mean()),
+        "median_first_return_step": float(np.median(first[ret_mask])) if ret_mask.any() else None,
+        "stayed_up_fraction_of_returned": (float(r["up_at_end"][ret_mask].mean())
+                                           if ret_mask.any() else None),
+        "mean_return_ood_zeroed": float(r["return"].mean()),
+        "std_return_ood_zeroed": float(r["return"].std()),
+        "seconds": seconds,
+    }
+
+
+def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0) -> dict:
+    """Smallest |root pitch| (degrees) per native-MuJoCo HalfCheetah episode from the flipped
+    spawn under uniform random actions held `hold` steps; an episode stops at its return."""
+    import mujoco
+
+    env = envs.make("halfcheetah", "recover")
+    m, rng = env.mj_model, np.random.default_rng(seed)
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi
+    closest, returned = [], 0
+    for _ in range(episodes):
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(env._spawn_q, np.float64)
+        d.qvel[:] = env.reset_noise * rng.standard_normal(m.nv)
+        mujoco.mj_forward(m, d)
+        best = np.pi
+        for t in range(steps):
+            if t % hold == 0:
+                a = rng.uniform(-1.0, 1.0, m.nu)
+            d.ctrl[:] = a
+            for _ in range(env.n_frames):
+                mujoco.mj_step(m, d)
+            best = min(best, abs(wrap(d.qpos[2])))
+            if best <= np.pi / 2:
+                returned += 1
+                break
+        closest.append(np.degrees(best))
+    c = np.asarray(closest)
+    return {"task": "halfcheetah", "policy": f"native-random-k{hold}", "episodes": episodes,
+            "returned_fraction": returned / episodes, "closest_pitch_deg_median": float(np.median(c)),
+            "closest_pitch_deg_p10": float(np.percentile(c, 10)),
+            "closest_pitch_deg_min": float(c.min())}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=["hopper", "walker2d", "halfcheetah", "ant"],
+                   choices=envs.TASKS)
+    p.add_argument("--envs", type=int, default=128, help="episodes per policy")
+    p.add_argument("--steps", type=int, default=1000, help="control steps per episode")
+    p.add_argument("--holds", type=int, nargs="+", default=[1, 5],
+                   help="random actions are held for each of these numbers of steps")
+    p.add_argument("--no-pi-pre", action="store_true", help="skip the shipped policy")
+    p.add_argument("--native-cheetah", type=int, default=0, metavar="N",
+                   help="also N native-MuJoCo HalfCheetah episodes per hold (closest approach)")
+    p.add_argument("--out", default=None, help="JSON file for the results")
+    a = p.parse_args(argv)
+    for name, v in (("--envs", a.envs), ("--steps", a.steps), *(("--holds", h) for h in a.holds)):
+        if v < 1:
+            p.error(f"{name} must be >= 1, got {v}")
+    dev = jax.devices()[0]
+    result = {"device_kind": dev.device_kind, "args": vars(a), "rows": []}
+    print(f"| task | policy | episodes returned | median first return step | returned and up at "
+          f"step {a.steps} | mean return (OOD reward zeroed) |\n|---|---|---:|---:|---:|---:|",
+          flush=True)
+    for task in a.tasks:
+        env = envs.make(task, "recover", episode_length=a.steps)
+        policies = [(f"random-k{h}", random_policy(env.action_size, h)) for h in a.holds]
+        if not a.no_pi_pre:
+            cfg = sac_lib.SACConfig()
+            nets, _ = checkpoint.load_pretrained(task, env.observation_size, env.action_size, cfg)
+            sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
+            policies.append(("pi_pre", lambda obs, key, t, sac=sac, nets=nets: sac.policy(
+                nets["policy_params"], nets["normalizer"], obs, key, deterministic=True)))
+        for pname, act in policies:
+            t0 = time.perf_counter()
+            row = {"task": task, "policy": pname,
+                   **summarize(rollout(env, act, a.envs, a.steps), 0.0)}
+            row["seconds"] = time.perf_counter() - t0
+            result["rows"].append(row)
+            fmt = lambda x, s: "n/a" if x is None else format(x, s)
+            print(f"| {task} | {pname} | {row['returned_fraction']:.1%} | "
+                  f"{fmt(row['median_first_return_step'], '.0f')} | "
+                  f"{fmt(row['stayed_up_fraction_of_returned'], '.1%')} | "
+                  f"{row['mean_return_ood_zeroed']:.1f} ± {row['std_return_ood_zeroed']:.1f} |",
+                  flush=True)
+            save(result, a.out)
+    for h in a.holds if a.native_cheetah else ():
+        row = native_cheetah(a.native_cheetah, a.steps, h)
+        result["rows"].append(row)
+        print(f"native MuJoCo halfcheetah, random actions held {h}: returned "
+              f"{row['returned_fraction']:.1%} of {row['episodes']}; closest |pitch| median "
+              f"{row['closest_pitch_deg_median']:.0f} deg, p10 {row['closest_pitch_deg_p10']:.0f}, "
+              f"min {row['closest_pitch_deg_min']:.0f} (a return needs <= 90)", flush=True)
+        save(result, a.out)
+    return 0
+
+
+def save(result: dict, out: str | None) -> None:
+    if out:  # after every row, so a run cut short keeps what it measured
+        with open(out + ".part", "w") as f:
+            json.dump(result, f, indent=1)
+        os.replace(out + ".part", out)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
