@@ -20,10 +20,14 @@ With `--native-cheetah N` it also rolls N HalfCheetah episodes per hold in nativ
 (the env's own `mj_model` and solver options, its spawn with velocity noise 0.1, 5 physics
 steps per control step, NumPy random actions), and reports how close each came to a return:
 the smallest |root pitch| it reached (a return needs <= 90 degrees). A check of the MJX
-figure that does not go through MJX.
+figure that does not go through MJX. With `--cheetah-cem ITERS` a cross-entropy search over
+open-loop programs of piecewise-constant actions (a new action every 10 control steps, 300
+steps, population 64) looks for any action sequence that turns the native HalfCheetah over:
+the best program's smallest |root pitch| per iteration.
 
     python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
-        [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--out FILE.json]
+        [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--cheetah-cem 30]
+        [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -91,35 +95,80 @@ def summarize(r: dict, seconds: float) -> dict:
     }
 
 
-def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0) -> dict:
-    """Smallest |root pitch| (degrees) per native-MuJoCo HalfCheetah episode from the flipped
-    spawn under uniform random actions held `hold` steps; an episode stops at its return."""
+def _cheetah():
+    env = envs.make("halfcheetah", "recover")
+    return env, env.mj_model
+
+
+def _pitch_wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def cheetah_closest_pitch(env, m, actions: np.ndarray, qvel0: np.ndarray) -> float:
+    """Smallest |root pitch| (radians) native MuJoCo's HalfCheetah reaches from the flipped
+    spawn (velocity `qvel0`) under `actions` (one row per control step); stops at a return."""
     import mujoco
 
-    env = envs.make("halfcheetah", "recover")
-    m, rng = env.mj_model, np.random.default_rng(seed)
-    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi
-    closest, returned = [], 0
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env._spawn_q, np.float64)
+    d.qvel[:] = qvel0
+    mujoco.mj_forward(m, d)
+    best = np.pi
+    for a in actions:
+        d.ctrl[:] = a
+        for _ in range(env.n_frames):
+            mujoco.mj_step(m, d)
+        best = min(best, abs(_pitch_wrap(d.qpos[2])))
+        if best <= np.pi / 2:
+            break
+    return best
+
+
+def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed: int = 0,
+                elite: int = 8) -> dict:
+    """Cross-entropy search for an open-loop program that turns the native HalfCheetah over."""
+    env, m = _cheetah()
+    rng = np.random.default_rng(seed)
+    shape = (int(np.ceil(steps / seg)), m.nu)
+    mean, std = np.zeros(shape), np.ones(shape)
+    history, best = [], (np.pi, None)
+    for it in range(iters):
+        xs = mean + std * rng.standard_normal((pop, *shape))
+        progs = np.clip(xs, -1.0, 1.0)
+        scores = np.array([cheetah_closest_pitch(env, m, np.repeat(x, seg, 0)[:steps],
+                                                 np.zeros(m.nv)) for x in progs])
+        order = np.argsort(scores)
+        if scores[order[0]] < best[0]:
+            best = (float(scores[order[0]]), progs[order[0]])
+        el = xs[order[:elite]]
+        mean, std = 0.7 * el.mean(0) + 0.3 * mean, 0.7 * el.std(0) + 0.3 * std + 0.02
+        history.append(float(np.degrees(scores[order[0]])))
+        print(f"  cem iteration {it + 1}/{iters}: best |pitch| {history[-1]:.0f} deg "
+              f"(a return needs <= 90)", flush=True)
+        if best[0] <= np.pi / 2:
+            break
+    return {"task": "halfcheetah", "policy": "native-cem-open-loop", "population": pop,
+            "steps": steps, "segment": seg, "iterations": len(history),
+            "best_pitch_deg_per_iteration": history, "returned": best[0] <= np.pi / 2,
+            "best_pitch_deg": float(np.degrees(best[0])),
+            "best_program": None if best[1] is None else best[1].tolist()}
+
+
+def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0) -> dict:
+    """Smallest |root pitch| (degrees) per native-MuJoCo HalfCheetah episode from the flipped
+    spawn (velocity noise as the env's reset draws it) under uniform random actions held
+    `hold` steps; an episode stops at its return."""
+    env, m = _cheetah()
+    rng = np.random.default_rng(seed)
+    closest = []
     for _ in range(episodes):
-        d = mujoco.MjData(m)
-        d.qpos[:] = np.asarray(env._spawn_q, np.float64)
-        d.qvel[:] = env.reset_noise * rng.standard_normal(m.nv)
-        mujoco.mj_forward(m, d)
-        best = np.pi
-        for t in range(steps):
-            if t % hold == 0:
-                a = rng.uniform(-1.0, 1.0, m.nu)
-            d.ctrl[:] = a
-            for _ in range(env.n_frames):
-                mujoco.mj_step(m, d)
-            best = min(best, abs(wrap(d.qpos[2])))
-            if best <= np.pi / 2:
-                returned += 1
-                break
-        closest.append(np.degrees(best))
+        qvel0 = env.reset_noise * rng.standard_normal(m.nv)
+        actions = np.repeat(rng.uniform(-1.0, 1.0, (-(-steps // hold), m.nu)), hold, 0)[:steps]
+        closest.append(np.degrees(cheetah_closest_pitch(env, m, actions, qvel0)))
     c = np.asarray(closest)
     return {"task": "halfcheetah", "policy": f"native-random-k{hold}", "episodes": episodes,
-            "returned_fraction": returned / episodes, "closest_pitch_deg_median": float(np.median(c)),
+            "returned_fraction": float(np.mean(c <= 90.0)),
+            "closest_pitch_deg_median": float(np.median(c)),
             "closest_pitch_deg_p10": float(np.percentile(c, 10)),
             "closest_pitch_deg_min": float(c.min())}
 
@@ -135,6 +184,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-pi-pre", action="store_true", help="skip the shipped policy")
     p.add_argument("--native-cheetah", type=int, default=0, metavar="N",
                    help="also N native-MuJoCo HalfCheetah episodes per hold (closest approach)")
+    p.add_argument("--cheetah-cem", type=int, default=0, metavar="ITERS",
+                   help="also a cross-entropy search of ITERS iterations for an open-loop "
+                        "program that turns the native HalfCheetah over")
     p.add_argument("--out", default=None, help="JSON file for the results")
     a = p.parse_args(argv)
     for name, v in (("--envs", a.envs), ("--steps", a.steps), *(("--holds", h) for h in a.holds)):
@@ -174,6 +226,13 @@ def main(argv=None) -> int:
               f"{row['returned_fraction']:.1%} of {row['episodes']}; closest |pitch| median "
               f"{row['closest_pitch_deg_median']:.0f} deg, p10 {row['closest_pitch_deg_p10']:.0f}, "
               f"min {row['closest_pitch_deg_min']:.0f} (a return needs <= 90)", flush=True)
+        save(result, a.out)
+    if a.cheetah_cem:
+        print("native MuJoCo halfcheetah, cross-entropy search over open-loop programs:")
+        row = cheetah_cem(a.cheetah_cem)
+        result["rows"].append(row)
+        print(f"  best |pitch| {row['best_pitch_deg']:.0f} deg after {row['iterations']} "
+              f"iterations; returned: {row['returned']}", flush=True)
         save(result, a.out)
     return 0
 
