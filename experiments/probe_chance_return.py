@@ -80,7 +80,7 @@ def random_policy(action_size: int, hold: int):
     return act
 
 
-def summarize(r: dict, seconds: float) -> dict:
+def summarize(r: dict) -> dict:
     first = r["first_return_step"]
     ret_mask = first >= 0
     return {
@@ -91,7 +91,6 @@ def summarize(r: dict, seconds: float) -> dict:
                                            if ret_mask.any() else None),
         "mean_return_ood_zeroed": float(r["return"].mean()),
         "std_return_ood_zeroed": float(r["return"].std()),
-        "seconds": seconds,
     }
 
 
@@ -209,7 +208,7 @@ def main(argv=None) -> int:
         for pname, act in policies:
             t0 = time.perf_counter()
             row = {"task": task, "policy": pname,
-                   **summarize(rollout(env, act, a.envs, a.steps), 0.0)}
+                   **summarize(rollout(env, act, a.envs, a.steps))}
             row["seconds"] = time.perf_counter() - t0
             result["rows"].append(row)
             fmt = lambda x, s: "n/a" if x is None else format(x, s)
