@@ -100,6 +100,8 @@ def _cheetah():
 
 
 def _pitch_wrap(a):
+    # A NumPy twin of envs._wrap_angle (jnp), for HalfCheetah.is_ood's rule (|wrapped root
+    # pitch| > pi/2) in the native loop: a jax call per physics step would dominate it.
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
