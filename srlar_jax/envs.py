@@ -288,8 +288,14 @@ class Ant(RecoveryEnv):
 
 class HalfCheetah(RecoveryEnv):
     """HalfCheetah: reward = forward velocity - 0.1 |a|^2. OOD: the wrapped root pitch beyond
-    +-pi/2. Recovery spawn: flipped (rooty -165 degrees), lowered onto the floor, velocity
-    noise 0.1."""
+    +-pi/2. Recovery spawn: flipped (rooty -165 degrees) with the back thigh bent to 60 degrees,
+    lowered onto the floor, velocity noise 0.1 (SeRO's HalfCheetahOODEnv.init_qpos).
+
+    The bent back thigh matters: its joint spring (stiffness 240) kicks the body as it
+    relaxes. From the same pose with the thigh straight, a cross-entropy search over open-loop
+    action programs levels off at 120 degrees of pitch and never turns the cheetah over (a
+    return needs 90); with the thigh bent it finds a return within a few iterations
+    (experiments/results/2026-12-18-chance-return/)."""
 
     xml = "half_cheetah.xml"
     n_frames = 5
@@ -301,6 +307,7 @@ class HalfCheetah(RecoveryEnv):
         q = self._init_q.copy()
         q[2] = np.deg2rad(-165.0)
         q[1] = -0.5
+        q[self.mj_model.joint("bthigh").qposadr[0]] = np.deg2rad(60.0)
         return q
 
     def recovery_reset(self, rng):

@@ -121,6 +121,15 @@ def test_halfcheetah_ood_wraps_the_pitch():
         assert bool(env.is_ood(ps.replace(q=ps.q.at[2].set(pitch)))) == ood, pitch
 
 
+def test_halfcheetah_spawn_is_seros_pose():
+    # SeRO's HalfCheetahOODEnv.init_qpos (rootx, rootz, rooty, bthigh, ...): on its back at
+    # rooty -165 degrees with the back thigh bent to 60 degrees, every other joint straight;
+    # only the root height is ours (rested on the floor).
+    q = np.asarray(envs.make("halfcheetah", "recover")._spawn_q, np.float64)
+    np.testing.assert_allclose(q[2:], np.deg2rad([-165.0, 60.0, 0, 0, 0, 0, 0]), atol=1e-6)
+    assert q[0] == 0.0
+
+
 def _step(env, state):
     return jax.jit(env.step)(state, jnp.zeros(env.action_size))
 
