@@ -23,11 +23,13 @@ the smallest |root pitch| it reached (a return needs <= 90 degrees). A check of 
 figure that does not go through MJX. With `--cheetah-cem ITERS` a cross-entropy search over
 open-loop programs of piecewise-constant actions (a new action every 10 control steps, 300
 steps, population 64) looks for any action sequence that turns the native HalfCheetah over:
-the best program's smallest |root pitch| per iteration.
+the best program's smallest |root pitch| per iteration. Both native runs take
+`--cheetah-joints sero` (SeRO's back-thigh joint: range to 120 degrees, gear 150, applied to
+our model file) and `--cheetah-thigh DEG` (the spawn's back-thigh angle; the env's is 60).
 
     python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
         [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--cheetah-cem 30]
-        [--out FILE.json]
+        [--cheetah-joints ours|sero] [--cheetah-thigh DEG] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -94,9 +96,32 @@ def summarize(r: dict) -> dict:
     }
 
 
-def _cheetah():
+# SeRO's half_cheetah.xml differs from gym's (and so from ours) in two places, both on the
+# back thigh: its joint range reaches 120 degrees (2.094 rad; gym 60, 1.05) and its motor has
+# gear 150 (gym 120). `--cheetah-joints sero` applies those two edits to our model file.
+_SERO_JOINTS = (('range="-.52 1.05"', 'range="-.52 2.094"'),
+                ('<motor gear="120" joint="bthigh"', '<motor gear="150" joint="bthigh"'))
+
+
+def _cheetah(joints: str = "ours", thigh_deg: float | None = None):
+    """The recovery env, the native model (ours, or with SeRO's back-thigh joint) and the
+    spawn qpos (the env's, or with the back thigh at `thigh_deg`, rested on the floor)."""
+    import mujoco
+
     env = envs.make("halfcheetah", "recover")
-    return env, env.mj_model
+    m, spawn = env.mj_model, np.asarray(env._spawn_q, np.float64)
+    if joints == "sero":
+        xml = (envs.ASSETS / env.xml).read_text()
+        for old, new in _SERO_JOINTS:
+            if xml.count(old) != 1:
+                raise RuntimeError(f"{env.xml} no longer has exactly one {old!r}")
+            xml = xml.replace(old, new)
+        m = mujoco.MjModel.from_xml_string(xml)
+    if thigh_deg is not None:
+        q = spawn.copy()
+        q[m.joint("bthigh").qposadr[0]] = np.deg2rad(thigh_deg)
+        spawn = envs._rest_on_floor(m, q, env.z_index)
+    return env, m, spawn
 
 
 def _pitch_wrap(a):
@@ -105,13 +130,14 @@ def _pitch_wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def cheetah_closest_pitch(env, m, actions: np.ndarray, qvel0: np.ndarray) -> float:
-    """Smallest |root pitch| (radians) native MuJoCo's HalfCheetah reaches from the flipped
-    spawn (velocity `qvel0`) under `actions` (one row per control step); stops at a return."""
+def cheetah_closest_pitch(env, m, spawn, actions: np.ndarray, qvel0: np.ndarray) -> float:
+    """Smallest |root pitch| (radians) native MuJoCo's HalfCheetah (model `m`) reaches from
+    the flipped `spawn` (velocity `qvel0`) under `actions` (one row per control step); stops
+    at a return."""
     import mujoco
 
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(env._spawn_q, np.float64)
+    d.qpos[:] = spawn
     d.qvel[:] = qvel0
     mujoco.mj_forward(m, d)
     best = np.pi
@@ -126,9 +152,9 @@ def cheetah_closest_pitch(env, m, actions: np.ndarray, qvel0: np.ndarray) -> flo
 
 
 def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed: int = 0,
-                elite: int = 8) -> dict:
+                elite: int = 8, joints: str = "ours", thigh_deg: float | None = None) -> dict:
     """Cross-entropy search for an open-loop program that turns the native HalfCheetah over."""
-    env, m = _cheetah()
+    env, m, spawn = _cheetah(joints, thigh_deg)
     rng = np.random.default_rng(seed)
     shape = (int(np.ceil(steps / seg)), m.nu)
     mean, std = np.zeros(shape), np.ones(shape)
@@ -136,7 +162,7 @@ def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed
     for it in range(iters):
         xs = mean + std * rng.standard_normal((pop, *shape))
         progs = np.clip(xs, -1.0, 1.0)
-        scores = np.array([cheetah_closest_pitch(env, m, np.repeat(x, seg, 0)[:steps],
+        scores = np.array([cheetah_closest_pitch(env, m, spawn, np.repeat(x, seg, 0)[:steps],
                                                  np.zeros(m.nv)) for x in progs])
         order = np.argsort(scores)
         if scores[order[0]] < best[0]:
@@ -148,26 +174,29 @@ def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed
               f"(a return needs <= 90)", flush=True)
         if best[0] <= np.pi / 2:
             break
-    return {"task": "halfcheetah", "policy": "native-cem-open-loop", "population": pop,
+    return {"task": "halfcheetah", "policy": "native-cem-open-loop", "joints": joints,
+            "spawn_qpos": spawn.tolist(), "population": pop,
             "steps": steps, "segment": seg, "iterations": len(history),
             "best_pitch_deg_per_iteration": history, "returned": best[0] <= np.pi / 2,
             "best_pitch_deg": float(np.degrees(best[0])),
             "best_program": None if best[1] is None else best[1].tolist()}
 
 
-def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0) -> dict:
+def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0, joints: str = "ours",
+                   thigh_deg: float | None = None) -> dict:
     """Smallest |root pitch| (degrees) per native-MuJoCo HalfCheetah episode from the flipped
     spawn (velocity noise as the env's reset draws it) under uniform random actions held
     `hold` steps; an episode stops at its return."""
-    env, m = _cheetah()
+    env, m, spawn = _cheetah(joints, thigh_deg)
     rng = np.random.default_rng(seed)
     closest = []
     for _ in range(episodes):
         qvel0 = env.reset_noise * rng.standard_normal(m.nv)
         actions = np.repeat(rng.uniform(-1.0, 1.0, (-(-steps // hold), m.nu)), hold, 0)[:steps]
-        closest.append(np.degrees(cheetah_closest_pitch(env, m, actions, qvel0)))
+        closest.append(np.degrees(cheetah_closest_pitch(env, m, spawn, actions, qvel0)))
     c = np.asarray(closest)
-    return {"task": "halfcheetah", "policy": f"native-random-k{hold}", "episodes": episodes,
+    return {"task": "halfcheetah", "policy": f"native-random-k{hold}", "joints": joints,
+            "spawn_qpos": spawn.tolist(), "episodes": episodes,
             "returned_fraction": float(np.mean(c <= 90.0)),
             "closest_pitch_deg_median": float(np.median(c)),
             "closest_pitch_deg_p10": float(np.percentile(c, 10)),
@@ -176,8 +205,9 @@ def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=["hopper", "walker2d", "halfcheetah", "ant"],
-                   choices=envs.TASKS)
+    p.add_argument("--tasks", nargs="*", default=["hopper", "walker2d", "halfcheetah", "ant"],
+                   choices=envs.TASKS, help="MJX rollouts of these tasks (none: only the "
+                                            "native HalfCheetah runs)")
     p.add_argument("--envs", type=int, default=128, help="episodes per policy")
     p.add_argument("--steps", type=int, default=1000, help="control steps per episode")
     p.add_argument("--holds", type=int, nargs="+", default=[1, 5],
@@ -188,6 +218,12 @@ def main(argv=None) -> int:
     p.add_argument("--cheetah-cem", type=int, default=0, metavar="ITERS",
                    help="also a cross-entropy search of ITERS iterations for an open-loop "
                         "program that turns the native HalfCheetah over")
+    p.add_argument("--cheetah-joints", choices=("ours", "sero"), default="ours",
+                   help="native HalfCheetah runs only: our model, or with SeRO's back-thigh "
+                        "joint (range to 120 degrees, gear 150)")
+    p.add_argument("--cheetah-thigh", type=float, default=None, metavar="DEG",
+                   help="native HalfCheetah runs only: the spawn's back-thigh angle in degrees "
+                        "(default: the env's spawn, 60)")
     p.add_argument("--out", default=None, help="JSON file for the results")
     a = p.parse_args(argv)
     for name, v in (("--envs", a.envs), ("--steps", a.steps), *(("--holds", h) for h in a.holds)):
@@ -221,7 +257,8 @@ def main(argv=None) -> int:
                   flush=True)
             save(result, a.out)
     for h in a.holds if a.native_cheetah else ():
-        row = native_cheetah(a.native_cheetah, a.steps, h)
+        row = native_cheetah(a.native_cheetah, a.steps, h, joints=a.cheetah_joints,
+                             thigh_deg=a.cheetah_thigh)
         result["rows"].append(row)
         print(f"native MuJoCo halfcheetah, random actions held {h}: returned "
               f"{row['returned_fraction']:.1%} of {row['episodes']}; closest |pitch| median "
@@ -230,7 +267,7 @@ def main(argv=None) -> int:
         save(result, a.out)
     if a.cheetah_cem:
         print("native MuJoCo halfcheetah, cross-entropy search over open-loop programs:")
-        row = cheetah_cem(a.cheetah_cem)
+        row = cheetah_cem(a.cheetah_cem, joints=a.cheetah_joints, thigh_deg=a.cheetah_thigh)
         result["rows"].append(row)
         print(f"  best |pitch| {row['best_pitch_deg']:.0f} deg after {row['iterations']} "
               f"iterations; returned: {row['returned']}", flush=True)
