@@ -16,7 +16,8 @@ Sections (each prints a Markdown table):
 3. geometry: floor contacts of the flipped Ant at rest, and how far the torso must tilt before
    a lower leg (ankle capsule or foot) can reach the floor at all, given the joint ranges.
 4. variants: the random protocol on edited copies of the model (gym-like solver settings,
-   a higher spawn, more friction, wider ankle ranges).
+   a higher spawn, more friction, wider ankle ranges, and SeRO's Ant: its ankle ranges
+   reaching 0, its spawn with every joint at 0, or both).
 
     python experiments/probe_ant_flip.py [--episodes 200] [--variant-episodes 100]
         [--cem-iters 25] [--cem-pop 64] [--sections random cem geometry variants] [--workers 1]
@@ -122,6 +123,30 @@ def v_ankle_wide(m, q):
     return m, q
 
 
+def v_ankle_sero(m, q):
+    """SeRO's ant.xml: each ankle's range reaches 0 (straight), 0..70 or -70..0 degrees where
+    gym's stops at 30..70 or -70..-30; used by SeRO in both phases."""
+    for j in range(m.njnt):
+        if m.joint(j).name.startswith("ankle"):
+            lo, hi = m.jnt_range[j]
+            m.jnt_range[j] = (0.0, hi) if lo > 0 else (lo, 0.0)
+    return m, q
+
+
+def v_spawn_joints0(m, q):
+    """SeRO's AntOODEnv spawn: every hip and ankle at 0 (gym's qpos0: legs straight out), not
+    Brax's bent-leg init pose; with our ranges the ankles start outside them (as in gym)."""
+    q = q.copy()
+    q[7:] = 0.0
+    from srlar_jax import envs
+    return m, envs._rest_on_floor(m, q, 2)
+
+
+def v_sero(m, q):
+    """SeRO's Ant as a whole: its ankle ranges and its spawn (every joint at 0)."""
+    return v_spawn_joints0(*v_ankle_sero(m, q))
+
+
 def v_spawn_legs_down(m, q):
     """Flipped torso but ankles at the other end of their range (30 deg instead of 57):
     the legs' tips as low as the ranges allow."""
@@ -136,7 +161,8 @@ def v_spawn_legs_down(m, q):
 
 VARIANTS = {"env": v_env, "xml_solver": v_xml_solver, "gym_solver": v_gym_solver,
             "spawn_high": v_spawn_high, "friction2": v_friction2, "ankle_pm70": v_ankle_wide,
-            "spawn_ankles30": v_spawn_legs_down}
+            "spawn_ankles30": v_spawn_legs_down, "ankle_sero": v_ankle_sero,
+            "spawn_joints0": v_spawn_joints0, "sero": v_sero}
 
 
 def build(variant="env"):
