@@ -26,10 +26,13 @@ steps, population 64) looks for any action sequence that turns the native HalfCh
 the best program's smallest |root pitch| per iteration. Both native runs take
 `--cheetah-joints sero` (SeRO's back-thigh joint: range to 120 degrees, gear 150, applied to
 our model file) and `--cheetah-thigh DEG` (the spawn's back-thigh angle; the env's is 60).
+`--mjx-joints sero` runs the MJX rollouts on our model files with every joint difference of
+SeRO's files applied (`_SERO_JOINTS`), without pi_pre.
 
     python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
         [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--cheetah-cem 30]
-        [--cheetah-joints ours|sero] [--cheetah-thigh DEG] [--out FILE.json]
+        [--mjx-joints ours|sero] [--cheetah-joints ours|sero] [--cheetah-thigh DEG]
+        [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -96,11 +99,50 @@ def summarize(r: dict) -> dict:
     }
 
 
-# SeRO's half_cheetah.xml differs from gym's (and so from ours) in two places, both on the
-# back thigh: its joint range reaches 120 degrees (2.094 rad; gym 60, 1.05) and its motor has
-# gear 150 (gym 120). `--cheetah-joints sero` applies those two edits to our model file.
-_SERO_JOINTS = (('range="-.52 1.05"', 'range="-.52 2.094"'),
-                ('<motor gear="120" joint="bthigh"', '<motor gear="150" joint="bthigh"'))
+# SeRO's model files (SNUChanKim/SeRO, envs/assets) differ from gym's, and so from ours, in a
+# few joints; these edits apply those differences to our files (nothing of SeRO's is copied):
+# HalfCheetah's back thigh reaches 120 degrees (2.094 rad; gym 1.05) with gear 150 (gym 120);
+# Ant's ankles reach 0 degrees (straight; gym stops at 30); Walker2d's thighs only reach -30
+# degrees (-0.5236 rad; gym -150). Hopper's file is gym's.
+_SERO_JOINTS = {
+    "halfcheetah": (('range="-.52 1.05"', 'range="-.52 2.094"'),
+                    ('<motor gear="120" joint="bthigh"', '<motor gear="150" joint="bthigh"')),
+    "ant": tuple((f'name="ankle_{i}" pos="0.0 0.0 0.0" range="{r}"',
+                  f'name="ankle_{i}" pos="0.0 0.0 0.0" range="{n}"')
+                 for i, r, n in ((1, "30 70", "0 70"), (2, "-70 -30", "-70 0"),
+                                 (3, "-70 -30", "-70 0"), (4, "30 70", "0 70"))),
+    "walker2d": tuple((f'name="{j}" pos="0 0 0" axis="0 -1 0" range="-2.61799 0"',
+                       f'name="{j}" pos="0 0 0" axis="0 -1 0" range="-0.523599 0"')
+                      for j in ("thigh_joint", "thigh_left_joint")),
+    "hopper": (),
+}
+
+
+def sero_joints_xml(task: str) -> str:
+    """Our model file of `task` with SeRO's joint differences applied."""
+    name = envs.make(task, "train").xml
+    xml = (envs.ASSETS / name).read_text()
+    for old, new in _SERO_JOINTS[task]:
+        if xml.count(old) != 1:
+            raise RuntimeError(f"{name} no longer has exactly one {old!r}")
+        xml = xml.replace(old, new)
+    return xml
+
+
+def make_env(task: str, joints: str, steps: int):
+    """The recovery env of `task`, on our model or with SeRO's joints (a subclass whose model
+    file is the edited copy, written to a temporary directory)."""
+    if joints == "ours":
+        return envs.make(task, "recover", episode_length=steps)
+    import tempfile
+
+    base = type(envs.make(task, "train"))
+    path = os.path.join(tempfile.mkdtemp(prefix="sero-joints-"), base.xml)
+    with open(path, "w") as f:
+        f.write(sero_joints_xml(task))
+    # envs.ASSETS / an absolute path is that path.
+    return type(base.__name__ + "SeroJoints", (base,), {"xml": path})(
+        phase="recover", episode_length=steps)
 
 
 def _cheetah(joints: str = "ours", thigh_deg: float | None = None):
@@ -111,12 +153,7 @@ def _cheetah(joints: str = "ours", thigh_deg: float | None = None):
     env = envs.make("halfcheetah", "recover")
     m, spawn = env.mj_model, np.asarray(env._spawn_q, np.float64)
     if joints == "sero":
-        xml = (envs.ASSETS / env.xml).read_text()
-        for old, new in _SERO_JOINTS:
-            if xml.count(old) != 1:
-                raise RuntimeError(f"{env.xml} no longer has exactly one {old!r}")
-            xml = xml.replace(old, new)
-        m = mujoco.MjModel.from_xml_string(xml)
+        m = mujoco.MjModel.from_xml_string(sero_joints_xml("halfcheetah"))
     if thigh_deg is not None:
         q = spawn.copy()
         q[m.joint("bthigh").qposadr[0]] = np.deg2rad(thigh_deg)
@@ -218,6 +255,10 @@ def main(argv=None) -> int:
     p.add_argument("--cheetah-cem", type=int, default=0, metavar="ITERS",
                    help="also a cross-entropy search of ITERS iterations for an open-loop "
                         "program that turns the native HalfCheetah over")
+    p.add_argument("--mjx-joints", choices=("ours", "sero"), default="ours",
+                   help="MJX rollouts on our models, or with SeRO's joint ranges and gears "
+                        "(Ant's ankles, HalfCheetah's back thigh, Walker2d's thighs); with "
+                        "sero, pi_pre (trained on ours) is skipped")
     p.add_argument("--cheetah-joints", choices=("ours", "sero"), default="ours",
                    help="native HalfCheetah runs only: our model, or with SeRO's back-thigh "
                         "joint (range to 120 degrees, gear 150)")
@@ -235,9 +276,9 @@ def main(argv=None) -> int:
           f"step {a.steps} | mean return (OOD reward zeroed) |\n|---|---|---:|---:|---:|---:|",
           flush=True)
     for task in a.tasks:
-        env = envs.make(task, "recover", episode_length=a.steps)
+        env = make_env(task, a.mjx_joints, a.steps)
         policies = [(f"random-k{h}", random_policy(env.action_size, h)) for h in a.holds]
-        if not a.no_pi_pre:
+        if not a.no_pi_pre and a.mjx_joints == "ours":
             cfg = sac_lib.SACConfig()
             nets, _ = checkpoint.load_pretrained(task, env.observation_size, env.action_size, cfg)
             sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
@@ -245,7 +286,7 @@ def main(argv=None) -> int:
                 nets["policy_params"], nets["normalizer"], obs, key, deterministic=True)))
         for pname, act in policies:
             t0 = time.perf_counter()
-            row = {"task": task, "policy": pname,
+            row = {"task": task, "policy": pname, "joints": a.mjx_joints,
                    **summarize(rollout(env, act, a.envs, a.steps))}
             row["seconds"] = time.perf_counter() - t0
             result["rows"].append(row)
