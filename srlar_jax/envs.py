@@ -321,7 +321,12 @@ class HalfCheetah(RecoveryEnv):
         return v - self.ctrl_cost * jnp.sum(action**2), v
 
     def observe(self, ps):
-        return jnp.concatenate([ps.q[1:], ps.qd])
+        # The root pitch wrapped to [-pi, pi), as SeRO's HalfCheetahOODEnv observes it: a
+        # cheetah that turns over backwards (through 180 degrees) is seen at the angles the
+        # training phase saw, not 2 pi away. The training phase ends at |pitch| > pi/2, where
+        # the wrap changes nothing.
+        q = ps.q.at[2].set(_wrap_angle(ps.q[2]))
+        return jnp.concatenate([q[1:], ps.qd])
 
 
 class _Planar(RecoveryEnv):

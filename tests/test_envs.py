@@ -130,6 +130,19 @@ def test_halfcheetah_spawn_is_seros_pose():
     assert q[0] == 0.0
 
 
+def test_halfcheetah_observes_the_wrapped_pitch():
+    # A cheetah turned over backwards has rooty near -2 pi + small; it is observed as the
+    # same pose near 0 (SeRO's observation), and other entries are untouched.
+    env = envs.make("halfcheetah", "recover")
+    ps = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state
+    for pitch in (0.3, -1.2, 2.9):
+        for turns in (-1, 0, 1):
+            obs = np.asarray(env.observe(ps.replace(q=ps.q.at[2].set(pitch + 2 * np.pi * turns))))
+            ref = np.asarray(env.observe(ps.replace(q=ps.q.at[2].set(pitch))))
+            np.testing.assert_allclose(obs, ref, atol=1e-5)
+            assert abs(obs[1] - pitch) < 1e-5  # obs = q[1:], so the pitch is entry 1
+
+
 def _step(env, state):
     return jax.jit(env.step)(state, jnp.zeros(env.action_size))
 
