@@ -25,19 +25,21 @@ open-loop programs of piecewise-constant actions (a new action every 10 control 
 steps, population 64) looks for any action sequence that turns the native HalfCheetah over:
 the best program's smallest |root pitch| per iteration. Both native runs take
 `--cheetah-joints sero` (SeRO's back-thigh joint: range to 120 degrees, gear 150, applied to
-our model file) and `--cheetah-thigh DEG` (the spawn's back-thigh angle; the env's is 60).
+our model file), `--cheetah-thigh DEG` (the spawn's back-thigh angle; the env's is 60) and
+`--cheetah-thigh-stiffness K` (the back thigh's joint spring; the model's is 240).
 `--mjx-joints sero` runs the MJX rollouts on our model files with every joint difference of
 SeRO's files applied (`_SERO_JOINTS`), without pi_pre.
 
     python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
         [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--cheetah-cem 30]
         [--mjx-joints ours|sero] [--cheetah-joints ours|sero] [--cheetah-thigh DEG]
-        [--out FILE.json]
+        [--cheetah-thigh-stiffness K] [--out FILE.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import time
@@ -145,15 +147,20 @@ def make_env(task: str, joints: str, steps: int):
         phase="recover", episode_length=steps)
 
 
-def _cheetah(joints: str = "ours", thigh_deg: float | None = None):
-    """The recovery env, the native model (ours, or with SeRO's back-thigh joint) and the
-    spawn qpos (the env's, or with the back thigh at `thigh_deg`, rested on the floor)."""
+def _cheetah(joints: str = "ours", thigh_deg: float | None = None,
+             thigh_stiffness: float | None = None):
+    """The recovery env, the native model (ours, or with SeRO's back-thigh joint; the back
+    thigh's joint stiffness replaced by `thigh_stiffness`) and the spawn qpos (the env's, or
+    with the back thigh at `thigh_deg`, rested on the floor)."""
     import mujoco
 
     env = envs.make("halfcheetah", "recover")
     m, spawn = env.mj_model, np.asarray(env._spawn_q, np.float64)
     if joints == "sero":
         m = mujoco.MjModel.from_xml_string(sero_joints_xml("halfcheetah"))
+    if thigh_stiffness is not None:
+        m = copy.deepcopy(m)  # never edit the env's own model
+        m.jnt_stiffness[m.joint("bthigh").id] = thigh_stiffness
     if thigh_deg is not None:
         q = spawn.copy()
         q[m.joint("bthigh").qposadr[0]] = np.deg2rad(thigh_deg)
@@ -189,9 +196,10 @@ def cheetah_closest_pitch(env, m, spawn, actions: np.ndarray, qvel0: np.ndarray)
 
 
 def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed: int = 0,
-                elite: int = 8, joints: str = "ours", thigh_deg: float | None = None) -> dict:
-    """Cross-entropy search for an open-loop program that turns the native HalfCheetah over."""
-    env, m, spawn = _cheetah(joints, thigh_deg)
+                elite: int = 8, **model) -> dict:
+    """Cross-entropy search for an open-loop program that turns the native HalfCheetah over
+    (`model`: `_cheetah`'s arguments)."""
+    env, m, spawn = _cheetah(**model)
     rng = np.random.default_rng(seed)
     shape = (int(np.ceil(steps / seg)), m.nu)
     mean, std = np.zeros(shape), np.ones(shape)
@@ -211,7 +219,7 @@ def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed
               f"(a return needs <= 90)", flush=True)
         if best[0] <= np.pi / 2:
             break
-    return {"task": "halfcheetah", "policy": "native-cem-open-loop", "joints": joints,
+    return {"task": "halfcheetah", "policy": "native-cem-open-loop", **model,
             "spawn_qpos": spawn.tolist(), "population": pop,
             "steps": steps, "segment": seg, "iterations": len(history),
             "best_pitch_deg_per_iteration": history, "returned": best[0] <= np.pi / 2,
@@ -219,12 +227,11 @@ def cheetah_cem(iters: int, pop: int = 64, steps: int = 300, seg: int = 10, seed
             "best_program": None if best[1] is None else best[1].tolist()}
 
 
-def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0, joints: str = "ours",
-                   thigh_deg: float | None = None) -> dict:
+def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0, **model) -> dict:
     """Smallest |root pitch| (degrees) per native-MuJoCo HalfCheetah episode from the flipped
     spawn (velocity noise as the env's reset draws it) under uniform random actions held
-    `hold` steps; an episode stops at its return."""
-    env, m, spawn = _cheetah(joints, thigh_deg)
+    `hold` steps; an episode stops at its return (`model`: `_cheetah`'s arguments)."""
+    env, m, spawn = _cheetah(**model)
     rng = np.random.default_rng(seed)
     closest = []
     for _ in range(episodes):
@@ -232,7 +239,7 @@ def native_cheetah(episodes: int, steps: int, hold: int, seed: int = 0, joints: 
         actions = np.repeat(rng.uniform(-1.0, 1.0, (-(-steps // hold), m.nu)), hold, 0)[:steps]
         closest.append(np.degrees(cheetah_closest_pitch(env, m, spawn, actions, qvel0)))
     c = np.asarray(closest)
-    return {"task": "halfcheetah", "policy": f"native-random-k{hold}", "joints": joints,
+    return {"task": "halfcheetah", "policy": f"native-random-k{hold}", **model,
             "spawn_qpos": spawn.tolist(), "episodes": episodes,
             "returned_fraction": float(np.mean(c <= 90.0)),
             "closest_pitch_deg_median": float(np.median(c)),
@@ -265,6 +272,9 @@ def main(argv=None) -> int:
     p.add_argument("--cheetah-thigh", type=float, default=None, metavar="DEG",
                    help="native HalfCheetah runs only: the spawn's back-thigh angle in degrees "
                         "(default: the env's spawn, 60)")
+    p.add_argument("--cheetah-thigh-stiffness", type=float, default=None, metavar="K",
+                   help="native HalfCheetah runs only: the back thigh's joint stiffness "
+                        "(default: the model's, 240; 0 turns its spring off)")
     p.add_argument("--out", default=None, help="JSON file for the results")
     a = p.parse_args(argv)
     for name, v in (("--envs", a.envs), ("--steps", a.steps), *(("--holds", h) for h in a.holds)):
@@ -297,9 +307,10 @@ def main(argv=None) -> int:
                   f"{row['mean_return_ood_zeroed']:.1f} ± {row['std_return_ood_zeroed']:.1f} |",
                   flush=True)
             save(result, a.out)
+    cheetah_model = dict(joints=a.cheetah_joints, thigh_deg=a.cheetah_thigh,
+                         thigh_stiffness=a.cheetah_thigh_stiffness)
     for h in a.holds if a.native_cheetah else ():
-        row = native_cheetah(a.native_cheetah, a.steps, h, joints=a.cheetah_joints,
-                             thigh_deg=a.cheetah_thigh)
+        row = native_cheetah(a.native_cheetah, a.steps, h, **cheetah_model)
         result["rows"].append(row)
         print(f"native MuJoCo halfcheetah, random actions held {h}: returned "
               f"{row['returned_fraction']:.1%} of {row['episodes']}; closest |pitch| median "
@@ -308,7 +319,7 @@ def main(argv=None) -> int:
         save(result, a.out)
     if a.cheetah_cem:
         print("native MuJoCo halfcheetah, cross-entropy search over open-loop programs:")
-        row = cheetah_cem(a.cheetah_cem, joints=a.cheetah_joints, thigh_deg=a.cheetah_thigh)
+        row = cheetah_cem(a.cheetah_cem, **cheetah_model)
         result["rows"].append(row)
         print(f"  best |pitch| {row['best_pitch_deg']:.0f} deg after {row['iterations']} "
               f"iterations; returned: {row['returned']}", flush=True)

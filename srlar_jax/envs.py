@@ -294,8 +294,8 @@ class HalfCheetah(RecoveryEnv):
     The bent back thigh matters: its joint spring (stiffness 240) kicks the body as it
     relaxes. From the same pose with the thigh straight, a cross-entropy search over open-loop
     action programs levels off at 120 degrees of pitch and never turns the cheetah over (a
-    return needs 90); with the thigh bent it finds a return within a few iterations
-    (experiments/results/2026-12-18-chance-return/)."""
+    return needs 90); with the thigh bent it finds a return within a few iterations, and with
+    the thigh bent but its spring off it does not (experiments/results/2026-12-18-chance-return/)."""
 
     xml = "half_cheetah.xml"
     n_frames = 5
