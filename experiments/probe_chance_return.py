@@ -120,9 +120,14 @@ _SERO_JOINTS = {
 }
 
 
+def _task_class(task: str) -> type:
+    """The registered env class of a built-in task (read its `xml` without building an env)."""
+    return envs._REGISTRY[task]
+
+
 def sero_joints_xml(task: str) -> str:
     """Our model file of `task` with SeRO's joint differences applied."""
-    name = envs.make(task, "train").xml
+    name = _task_class(task).xml
     xml = (envs.ASSETS / name).read_text()
     for old, new in _SERO_JOINTS[task]:
         if xml.count(old) != 1:
@@ -138,7 +143,7 @@ def make_env(task: str, joints: str, steps: int):
         return envs.make(task, "recover", episode_length=steps)
     import tempfile
 
-    base = type(envs.make(task, "train"))
+    base = _task_class(task)
     path = os.path.join(tempfile.mkdtemp(prefix="sero-joints-"), base.xml)
     with open(path, "w") as f:
         f.write(sero_joints_xml(task))
