@@ -143,6 +143,24 @@ def test_halfcheetah_observes_the_wrapped_pitch():
             assert abs(obs[1] - pitch) < 1e-5  # obs = q[1:], so the pitch is entry 1
 
 
+def test_halfcheetah_mass_is_gyms_without_settotalmass():
+    # gym's half_cheetah.xml sets settotalmass="14": the masses and inertias computed from the
+    # geoms at the default density (1000) are scaled so that the total is 14 kg. MuJoCo 4
+    # deprecates the attribute, so our file states the scaled density instead; the compiled
+    # model must be the scaled one (float64 rounding apart).
+    text = (envs.ASSETS / "half_cheetah.xml").read_text()
+    compiler = next(line for line in text.splitlines() if "<compiler" in line)
+    assert "settotalmass" not in compiler
+    ours = mujoco.MjModel.from_xml_string(text)
+    unscaled = mujoco.MjModel.from_xml_string(text.replace('density="660.8849500774736" ', ""))
+    scale = 14.0 / unscaled.body_mass.sum()
+    assert abs(scale - 0.66088495) < 1e-8  # the attribute above did come out
+    assert abs(ours.body_mass.sum() - 14.0) < 1e-12
+    np.testing.assert_allclose(ours.body_mass, scale * unscaled.body_mass, rtol=1e-14)
+    np.testing.assert_allclose(ours.body_inertia, scale * unscaled.body_inertia, rtol=1e-14)
+    np.testing.assert_allclose(ours.body_ipos, unscaled.body_ipos, rtol=1e-14, atol=1e-16)
+
+
 def _step(env, state):
     return jax.jit(env.step)(state, jnp.zeros(env.action_size))
 

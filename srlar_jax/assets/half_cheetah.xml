@@ -35,12 +35,16 @@
 <!-- srlar_jax: derived from Brax's bundled half_cheetah.xml (Apache-2.0), itself from gym-MuJoCo.
      One change: the default geom has contype="1", so every body geom collides with the
      floor (conaffinity="1"), as in gym's models; body-body contacts stay off
-     (conaffinity="0" on body geoms). See DESIGN.md, 'Collision models'. -->
+     (conaffinity="0" on body geoms). See DESIGN.md, 'Collision models'.
+     And one rewrite: the compiler's settotalmass="14" (deprecated in MuJoCo 4) is replaced by
+     the default geom density that gives the same 14 kg, 1000 * 14 / 21.1837... kg/m^3; the
+     compiled masses and inertias equal the old file's to float64 rounding
+     (tests/test_envs.py::test_halfcheetah_mass_is_gyms_without_settotalmass). -->
 <mujoco model="cheetah">
-  <compiler angle="radian" coordinate="local" inertiafromgeom="true" settotalmass="14"/>
+  <compiler angle="radian" coordinate="local" inertiafromgeom="true"/>
   <default>
     <joint armature=".1" damping=".01" limited="true" solimplimit="0 .8 .03" solreflimit=".02 1" stiffness="8"/>
-    <geom conaffinity="0" condim="3" contype="1" friction=".4 .1 .1" solimp="0.0 0.8 0.01" solref="0.02 1" rgba="0.4 0.33 0.26 1.0"/>
+    <geom conaffinity="0" condim="3" contype="1" density="660.8849500774736" friction=".4 .1 .1" solimp="0.0 0.8 0.01" solref="0.02 1" rgba="0.4 0.33 0.26 1.0"/>
     <motor ctrllimited="true" ctrlrange="-1 1"/>
   </default>
   <size nstack="300000" nuser_geom="1"/>
