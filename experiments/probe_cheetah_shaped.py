@@ -1,0 +1,157 @@
+"""Can our SAC learn to turn the flipped HalfCheetah over when it is told which way is up?
+(CPU, minutes; issue 5: is the HalfCheetah turn-over learnable on our MJX model at all.)
+
+`probe_chance_return.py` found that the recovery HalfCheetah (SeRO's spawn, a16adec) can be
+turned over by an open-loop action program, but never returns by chance: 0 of 128 random
+episodes, 0 for pi_pre. A retraining learner then gets no return to learn from unless its OOD
+reward guides it there, which is what Eq. 2's aux reward (and SeRO's) are for. This probe asks
+the question beneath that, with a guide that is known to point the right way: plain SAC,
+retrained from the shipped pi_pre (`--retrain.method sac`, no KL, no encoder), in a recovery
+HalfCheetah whose OOD reward is `shaping * (1 - |pitch| / pi)` (wrapped pitch: 0 upside down,
+`shaping / 2` at the edge of the training distribution) instead of 0. In distribution the
+reward is the task's, and the episode ends on leaving it again, as in the recovery env.
+
+`--shaping 0` is the recovery env itself (plain SAC), the control. `--methods` retrains with
+other methods of the trainer as well (`srlar`, `aux_only`, `kl_only`; at the demo preset's
+retraining settings, the shipped anchor set): at `--shaping 0` the question of issue 5, whether
+Eq. 2's aux reward is the guide that gets the cheetah over. Reported per chunk: the
+share of training episodes that returned, the eval episodes' returned fraction and the mean
+eval return (shaped reward included, so compare only the returned fractions across shapings).
+Training episodes are `--episode-length` steps (200: five times the spawns of the paper's 1000
+for the same env steps). At the end the final policy, and pi_pre for reference, are scored as
+the paper scores retraining: in the unshaped recovery env, `--score-envs` episodes of 1000
+steps, deterministic actions, the reward zeroed in OOD states; with the returned fraction and
+the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
+
+    python experiments/probe_cheetah_shaped.py [--shaping 0 1] [--methods sac] [--num-envs 16]
+        [--total-env-steps 200000] [--episode-length 200] [--score-envs 32] [--out FILE.json]
+
+This is a probe of reachability by learning, not a method: the shaped reward knows the answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srlar_jax import checkpoint, config as config_lib, envs, sac as sac_lib, train
+
+
+def shaped_class(shaping: float):
+    """The recovery HalfCheetah with `shaping * (1 - |pitch| / pi)` as its OOD reward."""
+
+    class ShapedHalfCheetah(envs.HalfCheetah):
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            if self.phase != "recover" or shaping == 0:
+                return nxt
+            pitch = jnp.abs(envs._wrap_angle(nxt.pipeline_state.q[2]))
+            ood = nxt.metrics["ood"] > 0
+            bonus = shaping * (1.0 - pitch / jnp.pi)
+            return nxt.replace(reward=jnp.where(ood, bonus, nxt.reward))
+
+    return ShapedHalfCheetah
+
+
+def score(sac_state, sac_config, num_envs: int, key) -> dict:
+    """The paper's retraining score of a policy: recovery HalfCheetah, 1000-step episodes, the
+    OOD-zeroed reward summed until the episode ends, deterministic actions."""
+    env = envs.make("halfcheetah", "recover", envs.EPISODE_LENGTH)
+    sac = sac_lib.make_sac(env.observation_size, env.action_size, sac_config)
+
+    def one(carry, _):
+        state, alive, ret, returned = carry
+        action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs,
+                            deterministic=True)
+        nxt = jax.vmap(env.step)(state, action)
+        ret = ret + alive * nxt.reward
+        returned = returned | (alive & (nxt.info["returned"] > 0))
+        return (nxt, alive & (nxt.done == 0), ret, returned), None
+
+    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    init = (state, jnp.ones(num_envs, bool), jnp.zeros(num_envs), jnp.zeros(num_envs, bool))
+    (_, _, ret, returned), _ = jax.lax.scan(one, init, None, length=envs.EPISODE_LENGTH)
+    ret, returned = np.asarray(ret), np.asarray(returned)
+    return {"return_mean": float(ret.mean()), "return_std": float(ret.std()),
+            "returned_fraction": float(returned.mean())}
+
+
+def run(shaping: float, method: str, args) -> dict:
+    name = f"halfcheetah_shaped_{shaping:g}".replace(".", "_")
+    envs.register(name, shaped_class(shaping), overwrite=True)
+    base = config_lib.preset("halfcheetah", "demo", "recover")
+    cfg = dataclasses.replace(
+        base, env=name, num_envs=args.num_envs, total_env_steps=args.total_env_steps,
+        episode_length=args.episode_length, num_evals=args.num_evals,
+        num_eval_envs=args.num_eval_envs, buffer_size=args.total_env_steps,
+        grad_updates_per_iteration=args.updates, seed=args.seed,
+        retrain=dataclasses.replace(base.retrain, method=method))
+    config_lib.validate(cfg)
+    env = envs.make(name, "recover", cfg.episode_length)
+    pi_pre, meta = checkpoint.load_pretrained_dir(checkpoint.shipped_dir("halfcheetah"), "halfcheetah",
+                                               env.observation_size, env.action_size, cfg.sac)
+    initial = dict(pi_pre)
+    if cfg.retrain.uses_aux_reward:
+        initial["anchor_set"] = checkpoint.load_anchor_set(
+            checkpoint.shipped_dir("halfcheetah"), env.observation_size, env.action_size)
+    t0 = time.time()
+    final, metrics = jax.jit(train.make_train(cfg, initial))(jax.random.PRNGKey(cfg.seed))
+    metrics = jax.device_get(metrics)
+    wall = time.time() - t0
+    normal = float(meta["eval/return"])
+    key = jax.random.PRNGKey(10_000 + cfg.seed)
+    scores = {"retrained": score(final.sac, cfg.sac, args.score_envs, key),
+              "pi_pre": score(final.sac.replace(**pi_pre), cfg.sac, args.score_envs, key)}
+    for s in scores.values():
+        s["ratio_to_pi_pre_normal_return"] = s["return_mean"] / normal
+    keys = ["env_steps", "train/returned_fraction", "train/episodes", "eval/returned_fraction",
+            "eval/return", "retrain/aux_reward"]
+    rows = [{k: float(np.asarray(metrics[k])[i]) for k in keys if k in metrics}
+            for i in range(cfg.num_chunks)]
+    print(f"shaping {shaping:g}, method {method}: {wall:.0f}s (compile included)")
+    for r in rows:
+        print("  " + " | ".join(f"{k} {v:.3g}" for k, v in r.items()))
+    for who, s in scores.items():
+        print(f"  score ({who}, recovery env, 1000 steps, {args.score_envs} episodes): return "
+              f"{s['return_mean']:.1f} +- {s['return_std']:.1f}, returned "
+              f"{s['returned_fraction']:.2f}, ratio to pi_pre's normal-env return {normal:.0f}: "
+              f"{s['ratio_to_pi_pre_normal_return']:.2f}")
+    return {"shaping": shaping, "method": method, "wall_s": wall, "chunks": rows, "score": scores,
+            "pi_pre_normal_return": normal,
+            "config": {k: v for k, v in dataclasses.asdict(cfg).items()
+                       if not isinstance(v, dict)}}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--shaping", type=float, nargs="+", default=[0.0, 1.0])
+    p.add_argument("--methods", nargs="+", default=["sac"],
+                   choices=("sac", "srlar", "aux_only", "kl_only"))
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--total-env-steps", type=int, default=200_000)
+    p.add_argument("--episode-length", type=int, default=200)
+    p.add_argument("--updates", type=int, default=4, help="grad updates per iteration")
+    p.add_argument("--num-evals", type=int, default=10)
+    p.add_argument("--num-eval-envs", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--score-envs", type=int, default=32)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                         text=True).stdout.strip()
+    result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
+              "host": platform.node(), "runs": [run(s, m, args) for s in args.shaping for m in args.methods]}
+    if args.out:
+        checkpoint.write_json(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
