@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import platform
 import subprocess
 import time
@@ -42,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srlar_jax import checkpoint, config as config_lib, envs, sac as sac_lib, train
+from srlar_jax import checkpoint, config as config_lib, envs, train
 
 
 def shaped_class(shaping: float):
@@ -61,27 +60,22 @@ def shaped_class(shaping: float):
     return ShapedHalfCheetah
 
 
-def score(sac_state, sac_config, num_envs: int, key) -> dict:
-    """The paper's retraining score of a policy: recovery HalfCheetah, 1000-step episodes, the
-    OOD-zeroed reward summed until the episode ends, deterministic actions."""
-    env = envs.make("halfcheetah", "recover", envs.EPISODE_LENGTH)
-    sac = sac_lib.make_sac(env.observation_size, env.action_size, sac_config)
+def make_score(cfg, pi_pre: dict, num_envs: int):
+    """The paper's retraining score of a policy, as the trainer evaluates (`Trainer.evaluate`):
+    the stock recovery HalfCheetah, `num_envs` episodes of 1000 steps, the OOD-zeroed reward
+    summed until the episode ends, deterministic actions. One compiled function for every
+    SACState of `cfg`'s networks."""
+    cfg = dataclasses.replace(cfg, env="halfcheetah", episode_length=envs.EPISODE_LENGTH,
+                              num_eval_envs=num_envs,
+                              retrain=dataclasses.replace(cfg.retrain, method="sac"))
+    evaluate = jax.jit(train.make_trainer(cfg, pi_pre).evaluate)
 
-    def one(carry, _):
-        state, alive, ret, returned = carry
-        action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs,
-                            deterministic=True)
-        nxt = jax.vmap(env.step)(state, action)
-        ret = ret + alive * nxt.reward
-        returned = returned | (alive & (nxt.info["returned"] > 0))
-        return (nxt, alive & (nxt.done == 0), ret, returned), None
+    def score(sac_state, key) -> dict:
+        m = jax.device_get(evaluate(sac_state, key))
+        return {"return_mean": float(m["eval/return"]), "return_std": float(m["eval/return_std"]),
+                "returned_fraction": float(m["eval/returned_fraction"])}
 
-    state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-    init = (state, jnp.ones(num_envs, bool), jnp.zeros(num_envs), jnp.zeros(num_envs, bool))
-    (_, _, ret, returned), _ = jax.lax.scan(one, init, None, length=envs.EPISODE_LENGTH)
-    ret, returned = np.asarray(ret), np.asarray(returned)
-    return {"return_mean": float(ret.mean()), "return_std": float(ret.std()),
-            "returned_fraction": float(returned.mean())}
+    return score
 
 
 def run(shaping: float, method: str, args) -> dict:
@@ -96,20 +90,21 @@ def run(shaping: float, method: str, args) -> dict:
         retrain=dataclasses.replace(base.retrain, method=method))
     config_lib.validate(cfg)
     env = envs.make(name, "recover", cfg.episode_length)
-    pi_pre, meta = checkpoint.load_pretrained_dir(checkpoint.shipped_dir("halfcheetah"), "halfcheetah",
-                                               env.observation_size, env.action_size, cfg.sac)
-    initial = dict(pi_pre)
+    shipped = checkpoint.shipped_dir("halfcheetah")
+    pi_pre, meta = checkpoint.load_pretrained_dir(shipped, "halfcheetah", env.observation_size,
+                                                  env.action_size, cfg.sac)
+    initial = dict(pi_pre)  # pi_pre itself is scored below, without the anchor set
     if cfg.retrain.uses_aux_reward:
-        initial["anchor_set"] = checkpoint.load_anchor_set(
-            checkpoint.shipped_dir("halfcheetah"), env.observation_size, env.action_size)
+        initial["anchor_set"] = checkpoint.load_anchor_set(shipped, env.observation_size,
+                                                           env.action_size)
     t0 = time.time()
     final, metrics = jax.jit(train.make_train(cfg, initial))(jax.random.PRNGKey(cfg.seed))
     metrics = jax.device_get(metrics)
     wall = time.time() - t0
     normal = float(meta["eval/return"])
     key = jax.random.PRNGKey(10_000 + cfg.seed)
-    scores = {"retrained": score(final.sac, cfg.sac, args.score_envs, key),
-              "pi_pre": score(final.sac.replace(**pi_pre), cfg.sac, args.score_envs, key)}
+    score = make_score(cfg, pi_pre, args.score_envs)
+    scores = {"retrained": score(final.sac, key), "pi_pre": score(final.sac.replace(**pi_pre), key)}
     for s in scores.values():
         s["ratio_to_pi_pre_normal_return"] = s["return_mean"] / normal
     keys = ["env_steps", "train/returned_fraction", "train/episodes", "eval/returned_fraction",
