@@ -1,20 +1,23 @@
-"""Can our SAC learn to turn the flipped HalfCheetah over when it is told which way is up?
-(CPU, minutes; issue 5: is the HalfCheetah turn-over learnable on our MJX model at all.)
+"""Can our trainer learn to get a flipped planar agent (HalfCheetah, Hopper, Walker2d) back up?
+(CPU, minutes; issue 5: is the turn-over learnable on our MJX models at all, and do the
+methods learn it.)
 
 `probe_chance_return.py` found that the recovery HalfCheetah (SeRO's spawn, a16adec) can be
 turned over by an open-loop action program, but never returns by chance: 0 of 128 random
-episodes, 0 for pi_pre. A retraining learner then gets no return to learn from unless its OOD
-reward guides it there, which is what Eq. 2's aux reward (and SeRO's) are for. This probe asks
-the question beneath that, with a guide that is known to point the right way: plain SAC,
-retrained from the shipped pi_pre (`--retrain.method sac`, no KL, no encoder), in a recovery
-HalfCheetah whose OOD reward is `shaping * (1 - |pitch| / pi)` (wrapped pitch: 0 upside down,
-`shaping / 2` at the edge of the training distribution) instead of 0. In distribution the
-reward is the task's, and the episode ends on leaving it again, as in the recovery env.
+episodes, 0 for pi_pre; Hopper and Walker2d get up by chance in 16% and 22% of random episodes
+but almost never stay up. A retraining learner then gets little or no return to learn from
+unless its OOD reward guides it there, which is what Eq. 2's aux reward (and SeRO's) are for.
+This probe asks the question beneath that, with a guide that is known to point the right way:
+plain SAC, retrained from the shipped pi_pre of `--env` (`--retrain.method sac`, no KL, no
+encoder), in the recovery env whose OOD reward is `shaping * (1 - |pitch| / pi)` (the wrapped
+root pitch, qpos[2] on all three models: 0 upside down, `shaping / 2` at 90 degrees) instead of
+0. In distribution the reward is the task's, and the episode ends on leaving it again, as in the
+recovery env.
 
 `--shaping 0` is the recovery env itself (plain SAC), the control. `--methods` retrains with
 other methods of the trainer as well (`srlar`, `aux_only`, `kl_only`; at the demo preset's
 retraining settings, the shipped anchor set): at `--shaping 0` the question of issue 5, whether
-Eq. 2's aux reward is the guide that gets the cheetah over. Reported per chunk: the
+Eq. 2's aux reward is the guide that gets the agent up. Reported per chunk: the
 share of training episodes that returned, the eval episodes' returned fraction and the mean
 eval return (shaped reward included, so compare only the returned fractions across shapings).
 Training episodes are `--episode-length` steps (200: five times the spawns of the paper's 1000
@@ -23,10 +26,13 @@ the paper scores retraining: in the unshaped recovery env, `--score-envs` episod
 steps, deterministic actions, the reward zeroed in OOD states; with the returned fraction and
 the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
 
-    python experiments/probe_cheetah_shaped.py [--shaping 0 1] [--methods sac] [--num-envs 16]
-        [--total-env-steps 200000] [--episode-length 200] [--score-envs 32] [--out FILE.json]
+    python experiments/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
+        [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
+        [--score-envs 32] [--out FILE.json]
 
-This is a probe of reachability by learning, not a method: the shaped reward knows the answer.
+(Named `probe_cheetah_shaped.py`, HalfCheetah only, until `--env` came; `--env halfcheetah`,
+the default, is that probe unchanged.) This is a probe of reachability by learning, not a
+method: the shaped reward knows the answer.
 """
 
 from __future__ import annotations
@@ -44,10 +50,14 @@ import numpy as np
 from srlar_jax import checkpoint, config as config_lib, envs, train
 
 
-def shaped_class(shaping: float):
-    """The recovery HalfCheetah with `shaping * (1 - |pitch| / pi)` as its OOD reward."""
+# The planar tasks: qpos[2] is the root pitch (rooty) on each of their models.
+PLANAR = {"halfcheetah": envs.HalfCheetah, "hopper": envs.Hopper, "walker2d": envs.Walker2d}
 
-    class ShapedHalfCheetah(envs.HalfCheetah):
+
+def shaped_class(env_name: str, shaping: float):
+    """The recovery env of `env_name` with `shaping * (1 - |pitch| / pi)` as its OOD reward."""
+
+    class Shaped(PLANAR[env_name]):
         def step(self, state, action):
             nxt = super().step(state, action)
             if self.phase != "recover" or shaping == 0:
@@ -57,15 +67,15 @@ def shaped_class(shaping: float):
             bonus = shaping * (1.0 - pitch / jnp.pi)
             return nxt.replace(reward=jnp.where(ood, bonus, nxt.reward))
 
-    return ShapedHalfCheetah
+    return Shaped
 
 
-def make_score(cfg, pi_pre: dict, num_envs: int):
+def make_score(cfg, env_name: str, pi_pre: dict, num_envs: int):
     """The paper's retraining score of a policy, as the trainer evaluates (`Trainer.evaluate`):
-    the stock recovery HalfCheetah, `num_envs` episodes of 1000 steps, the OOD-zeroed reward
+    the stock recovery env, `num_envs` episodes of 1000 steps, the OOD-zeroed reward
     summed until the episode ends, deterministic actions. One compiled function for every
     SACState of `cfg`'s networks."""
-    cfg = dataclasses.replace(cfg, env="halfcheetah", episode_length=envs.EPISODE_LENGTH,
+    cfg = dataclasses.replace(cfg, env=env_name, episode_length=envs.EPISODE_LENGTH,
                               num_eval_envs=num_envs,
                               retrain=dataclasses.replace(cfg.retrain, method="sac"))
     evaluate = jax.jit(train.make_trainer(cfg, pi_pre).evaluate)
@@ -79,9 +89,9 @@ def make_score(cfg, pi_pre: dict, num_envs: int):
 
 
 def run(shaping: float, method: str, args) -> dict:
-    name = f"halfcheetah_shaped_{shaping:g}".replace(".", "_")
-    envs.register(name, shaped_class(shaping), overwrite=True)
-    base = config_lib.preset("halfcheetah", "demo", "recover")
+    name = f"{args.env}_shaped_{shaping:g}".replace(".", "_")
+    envs.register(name, shaped_class(args.env, shaping), overwrite=True)
+    base = config_lib.preset(args.env, "demo", "recover")
     cfg = dataclasses.replace(
         base, env=name, num_envs=args.num_envs, total_env_steps=args.total_env_steps,
         episode_length=args.episode_length, num_evals=args.num_evals,
@@ -90,8 +100,8 @@ def run(shaping: float, method: str, args) -> dict:
         retrain=dataclasses.replace(base.retrain, method=method))
     config_lib.validate(cfg)
     env = envs.make(name, "recover", cfg.episode_length)
-    shipped = checkpoint.shipped_dir("halfcheetah")
-    pi_pre, meta = checkpoint.load_pretrained_dir(shipped, "halfcheetah", env.observation_size,
+    shipped = checkpoint.shipped_dir(args.env)
+    pi_pre, meta = checkpoint.load_pretrained_dir(shipped, args.env, env.observation_size,
                                                   env.action_size, cfg.sac)
     initial = dict(pi_pre)  # pi_pre itself is scored below, without the anchor set
     if cfg.retrain.uses_aux_reward:
@@ -103,7 +113,7 @@ def run(shaping: float, method: str, args) -> dict:
     wall = time.time() - t0
     normal = float(meta["eval/return"])
     key = jax.random.PRNGKey(10_000 + cfg.seed)
-    score = make_score(cfg, pi_pre, args.score_envs)
+    score = make_score(cfg, args.env, pi_pre, args.score_envs)
     scores = {"retrained": score(final.sac, key), "pi_pre": score(final.sac.replace(**pi_pre), key)}
     for s in scores.values():
         s["ratio_to_pi_pre_normal_return"] = s["return_mean"] / normal
@@ -111,7 +121,7 @@ def run(shaping: float, method: str, args) -> dict:
             "eval/return", "retrain/aux_reward"]
     rows = [{k: float(np.asarray(metrics[k])[i]) for k in keys if k in metrics}
             for i in range(cfg.num_chunks)]
-    print(f"shaping {shaping:g}, method {method}: {wall:.0f}s (compile included)")
+    print(f"{args.env}, shaping {shaping:g}, method {method}: {wall:.0f}s (compile included)")
     for r in rows:
         print("  " + " | ".join(f"{k} {v:.3g}" for k, v in r.items()))
     for who, s in scores.items():
@@ -119,14 +129,15 @@ def run(shaping: float, method: str, args) -> dict:
               f"{s['return_mean']:.1f} +- {s['return_std']:.1f}, returned "
               f"{s['returned_fraction']:.2f}, ratio to pi_pre's normal-env return {normal:.0f}: "
               f"{s['ratio_to_pi_pre_normal_return']:.2f}")
-    return {"shaping": shaping, "method": method, "wall_s": wall, "chunks": rows, "score": scores,
-            "pi_pre_normal_return": normal,
+    return {"env": args.env, "shaping": shaping, "method": method, "wall_s": wall, "chunks": rows,
+            "score": scores, "pi_pre_normal_return": normal,
             "config": {k: v for k, v in dataclasses.asdict(cfg).items()
                        if not isinstance(v, dict)}}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="halfcheetah", choices=tuple(PLANAR))
     p.add_argument("--shaping", type=float, nargs="+", default=[0.0, 1.0])
     p.add_argument("--methods", nargs="+", default=["sac"],
                    choices=("sac", "srlar", "aux_only", "kl_only"))
