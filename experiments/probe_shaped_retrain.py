@@ -29,6 +29,7 @@ the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
     python experiments/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
         [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
         [--score-envs 32] [--out FILE.json]
+    python experiments/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
 
 (Named `probe_cheetah_shaped.py`, HalfCheetah only, until `--env` came; `--env halfcheetah`,
 the default, is that probe unchanged.) This is a probe of reachability by learning, not a
@@ -39,6 +40,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import pathlib
 import platform
 import subprocess
 import time
@@ -135,6 +138,25 @@ def run(shaping: float, method: str, args) -> dict:
                        if not isinstance(v, dict)}}
 
 
+def table(paths) -> str:
+    """The Markdown table of the runs in the probe's JSON files, one row per run."""
+    lines = ["| env | shaping | method | training episodes returned, per chunk | r_aux per step, "
+             "first -> last chunk | score: returned | score: return | ratio to pi_pre's "
+             "normal-env return |", "|---|---:|---|---|---|---:|---:|---:|"]
+    for path in paths:
+        for r in json.loads(pathlib.Path(path).read_text())["runs"]:
+            chunks = r["chunks"]
+            returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
+            aux = (f"{chunks[0]['retrain/aux_reward']:.3f} -> {chunks[-1]['retrain/aux_reward']:.3f}"
+                   if "retrain/aux_reward" in chunks[0] else "")
+            s = r["score"]["retrained"]
+            lines.append(
+                f"| {r.get('env', 'halfcheetah')} | {r['shaping']:g} | {r.get('method', 'sac')} | "
+                f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
+                f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |")
+    return "\n".join(lines)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="halfcheetah", choices=tuple(PLANAR))
@@ -150,7 +172,12 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--score-envs", type=int, default=32)
     p.add_argument("--out", default=None)
+    p.add_argument("--table", nargs="+", metavar="FILE.json",
+                   help="print the Markdown table of these result files and exit")
     args = p.parse_args()
+    if args.table:
+        print(table(args.table))
+        return
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                          text=True).stdout.strip()
     result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
