@@ -28,7 +28,7 @@ the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
 
     python experiments/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
         [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
-        [--score-envs 32] [--out FILE.json]
+        [--score-envs 32] [--seed 0] [--num-seeds 1] [--out FILE.json]
     python experiments/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
 
 (Named `probe_cheetah_shaped.py`, HalfCheetah only, until `--env` came; `--env halfcheetah`,
@@ -91,7 +91,10 @@ def make_score(cfg, env_name: str, pi_pre: dict, num_envs: int):
     return score
 
 
-def run(shaping: float, method: str, args) -> dict:
+def run(shaping: float, method: str, args) -> list[dict]:
+    """One run per seed: `--num-seeds` 1 trains PRNGKey(--seed) (the runs committed before
+    the option came); more train the trainer's own seed keys (`train.seed_keys`, the CLI's
+    `--num-seeds`) vmapped in one program."""
     name = f"{args.env}_shaped_{shaping:g}".replace(".", "_")
     envs.register(name, shaped_class(args.env, shaping), overwrite=True)
     base = config_lib.preset(args.env, "demo", "recover")
@@ -99,7 +102,7 @@ def run(shaping: float, method: str, args) -> dict:
         base, env=name, num_envs=args.num_envs, total_env_steps=args.total_env_steps,
         episode_length=args.episode_length, num_evals=args.num_evals,
         num_eval_envs=args.num_eval_envs, buffer_size=args.total_env_steps,
-        grad_updates_per_iteration=args.updates, seed=args.seed,
+        grad_updates_per_iteration=args.updates, seed=args.seed, num_seeds=args.num_seeds,
         retrain=dataclasses.replace(base.retrain, method=method))
     config_lib.validate(cfg)
     env = envs.make(name, "recover", cfg.episode_length)
@@ -111,47 +114,65 @@ def run(shaping: float, method: str, args) -> dict:
         initial["anchor_set"] = checkpoint.load_anchor_set(shipped, env.observation_size,
                                                            env.action_size)
     t0 = time.time()
-    final, metrics = jax.jit(train.make_train(cfg, initial))(jax.random.PRNGKey(cfg.seed))
+    train_one = train.make_train(cfg, initial)
+    if cfg.num_seeds == 1:
+        final, metrics = jax.jit(train_one)(jax.random.PRNGKey(cfg.seed))
+        final, metrics = jax.tree.map(lambda x: x[None], (final, metrics))
+    else:
+        final, metrics = jax.jit(jax.vmap(train_one))(train.seed_keys(cfg))
     metrics = jax.device_get(metrics)
     wall = time.time() - t0
     normal = float(meta["eval/return"])
     key = jax.random.PRNGKey(10_000 + cfg.seed)
     score = make_score(cfg, args.env, pi_pre, args.score_envs)
-    scores = {"retrained": score(final.sac, key), "pi_pre": score(final.sac.replace(**pi_pre), key)}
-    for s in scores.values():
-        s["ratio_to_pi_pre_normal_return"] = s["return_mean"] / normal
+    first = jax.tree.map(lambda x: x[0], final.sac)
+    pi_pre_score = score(first.replace(**pi_pre), key)
     keys = ["env_steps", "train/returned_fraction", "train/episodes", "eval/returned_fraction",
             "eval/return", "retrain/aux_reward"]
-    rows = [{k: float(np.asarray(metrics[k])[i]) for k in keys if k in metrics}
-            for i in range(cfg.num_chunks)]
-    print(f"{args.env}, shaping {shaping:g}, method {method}: {wall:.0f}s (compile included)")
-    for r in rows:
-        print("  " + " | ".join(f"{k} {v:.3g}" for k, v in r.items()))
-    for who, s in scores.items():
-        print(f"  score ({who}, recovery env, 1000 steps, {args.score_envs} episodes): return "
-              f"{s['return_mean']:.1f} +- {s['return_std']:.1f}, returned "
-              f"{s['returned_fraction']:.2f}, ratio to pi_pre's normal-env return {normal:.0f}: "
-              f"{s['ratio_to_pi_pre_normal_return']:.2f}")
-    return {"env": args.env, "shaping": shaping, "method": method, "wall_s": wall, "chunks": rows,
-            "score": scores, "pi_pre_normal_return": normal,
-            "config": {k: v for k, v in dataclasses.asdict(cfg).items()
-                       if not isinstance(v, dict)}}
+    print(f"{args.env}, shaping {shaping:g}, method {method}, {cfg.num_seeds} seed(s): "
+          f"{wall:.0f}s (compile included)")
+    out = []
+    for i in range(cfg.num_seeds):
+        scores = {"retrained": score(jax.tree.map(lambda x: x[i], final.sac), key),
+                  "pi_pre": dict(pi_pre_score)}
+        for s in scores.values():
+            s["ratio_to_pi_pre_normal_return"] = s["return_mean"] / normal
+        rows = [{k: float(np.asarray(metrics[k])[i, c]) for k in keys if k in metrics}
+                for c in range(cfg.num_chunks)]
+        seed = str(cfg.seed) if cfg.num_seeds == 1 else f"{cfg.seed}/{i}"
+        print(f"  seed {seed}")
+        for r in rows:
+            print("  " + " | ".join(f"{k} {v:.3g}" for k, v in r.items()))
+        for who, s in scores.items():
+            print(f"  score ({who}, recovery env, 1000 steps, {args.score_envs} episodes): "
+                  f"return {s['return_mean']:.1f} +- {s['return_std']:.1f}, returned "
+                  f"{s['returned_fraction']:.2f}, ratio to pi_pre's normal-env return "
+                  f"{normal:.0f}: {s['ratio_to_pi_pre_normal_return']:.2f}")
+        out.append({"env": args.env, "shaping": shaping, "method": method, "seed": seed,
+                    "wall_s": wall, "chunks": rows, "score": scores,
+                    "pi_pre_normal_return": normal,
+                    "config": {k: v for k, v in dataclasses.asdict(cfg).items()
+                               if not isinstance(v, dict)}})
+    return out
 
 
 def table(paths) -> str:
     """The Markdown table of the runs in the probe's JSON files, one row per run."""
-    lines = ["| env | shaping | method | training episodes returned, per chunk | r_aux per step, "
-             "first -> last chunk | score: returned | score: return | ratio to pi_pre's "
-             "normal-env return |", "|---|---:|---|---|---|---:|---:|---:|"]
+    lines = ["| env | shaping | method | seed | training episodes returned, per chunk | "
+             "r_aux per step, first -> last chunk | score: returned | score: return | "
+             "ratio to pi_pre's normal-env return |", "|---|---:|---|---|---|---|---:|---:|---:|"]
     for path in paths:
         for r in json.loads(pathlib.Path(path).read_text())["runs"]:
             chunks = r["chunks"]
             returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
-            aux = (f"{chunks[0]['retrain/aux_reward']:.3f} -> {chunks[-1]['retrain/aux_reward']:.3f}"
-                   if "retrain/aux_reward" in chunks[0] else "")
+            aux = ""
+            if "retrain/aux_reward" in chunks[0]:
+                aux = (f"{chunks[0]['retrain/aux_reward']:.3f} -> "
+                       f"{chunks[-1]['retrain/aux_reward']:.3f}")
             s = r["score"]["retrained"]
             lines.append(
                 f"| {r.get('env', 'halfcheetah')} | {r['shaping']:g} | {r.get('method', 'sac')} | "
+                f"{r.get('seed', r['config']['seed'])} | "
                 f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
                 f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |")
     return "\n".join(lines)
@@ -170,6 +191,8 @@ def main():
     p.add_argument("--num-evals", type=int, default=10)
     p.add_argument("--num-eval-envs", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-seeds", type=int, default=1,
+                   help="seeds vmapped in one program (more than 1: the trainer's seed keys)")
     p.add_argument("--score-envs", type=int, default=32)
     p.add_argument("--out", default=None)
     p.add_argument("--table", nargs="+", metavar="FILE.json",
@@ -181,7 +204,8 @@ def main():
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                          text=True).stdout.strip()
     result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
-              "host": platform.node(), "runs": [run(s, m, args) for s in args.shaping for m in args.methods]}
+              "host": platform.node(),
+              "runs": [r for s in args.shaping for m in args.methods for r in run(s, m, args)]}
     if args.out:
         checkpoint.write_json(args.out, result)
 
