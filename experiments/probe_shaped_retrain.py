@@ -43,14 +43,13 @@ import dataclasses
 import json
 import pathlib
 import platform
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srlar_jax import checkpoint, config as config_lib, envs, train
+from srlar_jax import checkpoint, cli, config as config_lib, envs, train
 
 
 # The planar tasks: qpos[2] is the root pitch (rooty) on each of their models.
@@ -201,8 +200,9 @@ def main():
     if args.table:
         print(table(args.table))
         return
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                         text=True).stdout.strip()
+    # The CLI's revision helper, over the whole checkout (this script and the library):
+    # "-dirty" when tracked code differs from HEAD, so the hash alone would not name it.
+    rev = cli._git_revision(pathlib.Path(__file__).resolve().parents[1])
     result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
               "host": platform.node(),
               "runs": [r for s in args.shaping for m in args.methods for r in run(s, m, args)]}
