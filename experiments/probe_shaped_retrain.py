@@ -30,6 +30,7 @@ the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
         [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
         [--score-envs 32] [--seed 0] [--num-seeds 1] [--out FILE.json]
     python experiments/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
+    python experiments/probe_shaped_retrain.py --seed-table FILE.json ...   # scores over seeds
 
 (Named `probe_cheetah_shaped.py`, HalfCheetah only, until `--env` came; `--env halfcheetah`,
 the default, is that probe unchanged.) This is a probe of reachability by learning, not a
@@ -177,6 +178,28 @@ def table(paths) -> str:
     return "\n".join(lines)
 
 
+def seed_table(paths) -> str:
+    """The Markdown table of the scores over seeds: one row per (env, shaping, method) across the
+    runs of the probe's JSON files, in the order first met, with the mean and population std."""
+    groups: dict[tuple, list[dict]] = {}
+    for path in paths:
+        for r in json.loads(pathlib.Path(path).read_text())["runs"]:
+            key = (r.get("env", "halfcheetah"), r["shaping"], r.get("method", "sac"))
+            groups.setdefault(key, []).append(r)
+    lines = ["| env | shaping | method | seeds | scores | mean +- std | "
+             "ratio to pi_pre's normal-env return, mean | score: returned |",
+             "|---|---:|---|---|---|---:|---:|---|"]
+    for (env, shaping, method), runs in groups.items():
+        scores = np.array([r["score"]["retrained"]["return_mean"] for r in runs])
+        seeds = ", ".join(str(r.get("seed", r["config"]["seed"])) for r in runs)
+        returned = ", ".join(f"{r['score']['retrained']['returned_fraction']:.2f}" for r in runs)
+        ratio = scores.mean() / runs[0]["pi_pre_normal_return"]
+        lines.append(f"| {env} | {shaping:g} | {method} | {seeds} | "
+                     f"{', '.join(f'{x:.0f}' for x in scores)} | {scores.mean():.0f} +- "
+                     f"{scores.std():.0f} | {ratio:.2f} | {returned} |")
+    return "\n".join(lines)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="halfcheetah", choices=tuple(PLANAR))
@@ -196,9 +219,14 @@ def main():
     p.add_argument("--out", default=None)
     p.add_argument("--table", nargs="+", metavar="FILE.json",
                    help="print the Markdown table of these result files and exit")
+    p.add_argument("--seed-table", nargs="+", metavar="FILE.json",
+                   help="print the Markdown table of the scores over seeds and exit")
     args = p.parse_args()
     if args.table:
         print(table(args.table))
+        return
+    if args.seed_table:
+        print(seed_table(args.seed_table))
         return
     # The CLI's revision helper, over the whole checkout (this script and the library):
     # "-dirty" when tracked code differs from HEAD, so the hash alone would not name it.
