@@ -28,9 +28,12 @@ the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
 
     python experiments/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
         [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
-        [--score-envs 32] [--seed 0] [--num-seeds 1] [--out FILE.json]
+        [--score-envs 32] [--seed 0] [--num-seeds 1] [--pretrained DIR] [--out FILE.json]
     python experiments/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
     python experiments/probe_shaped_retrain.py --seed-table FILE.json ...   # scores over seeds
+
+`--pretrained DIR` retrains from another pi_pre than the shipped one: a training run's
+`pretrained/` (its networks, normal-env eval return and anchor set); the tables then name it.
 
 (Named `probe_cheetah_shaped.py`, HalfCheetah only, until `--env` came; `--env halfcheetah`,
 the default, is that probe unchanged.) This is a probe of reachability by learning, not a
@@ -106,13 +109,17 @@ def run(shaping: float, method: str, args) -> list[dict]:
         retrain=dataclasses.replace(base.retrain, method=method))
     config_lib.validate(cfg)
     env = envs.make(name, "recover", cfg.episode_length)
-    shipped = checkpoint.shipped_dir(args.env)
-    pi_pre, meta = checkpoint.load_pretrained_dir(shipped, args.env, env.observation_size,
+    source = pathlib.Path(args.pretrained or checkpoint.shipped_dir(args.env))
+    pi_pre, meta = checkpoint.load_pretrained_dir(source, args.env, env.observation_size,
                                                   env.action_size, cfg.sac)
     initial = dict(pi_pre)  # pi_pre itself is scored below, without the anchor set
     if cfg.retrain.uses_aux_reward:
-        initial["anchor_set"] = checkpoint.load_anchor_set(shipped, env.observation_size,
+        initial["anchor_set"] = checkpoint.load_anchor_set(source, env.observation_size,
                                                            env.action_size)
+        if initial["anchor_set"] is None:
+            raise SystemExit(f"{source} holds no anchor set ({checkpoint.ANCHORS}/), which "
+                             f"method {method} needs; a training run writes one into "
+                             "run_dir/pretrained")
     t0 = time.time()
     train_one = train.make_train(cfg, initial)
     if cfg.num_seeds == 1:
@@ -149,6 +156,7 @@ def run(shaping: float, method: str, args) -> list[dict]:
                   f"{s['returned_fraction']:.2f}, ratio to pi_pre's normal-env return "
                   f"{normal:.0f}: {s['ratio_to_pi_pre_normal_return']:.2f}")
         out.append({"env": args.env, "shaping": shaping, "method": method, "seed": seed,
+                    "pretrained": args.pretrained or "shipped",
                     "wall_s": wall, "chunks": rows, "score": scores,
                     "pi_pre_normal_return": normal,
                     "config": {k: v for k, v in dataclasses.asdict(cfg).items()
@@ -161,20 +169,24 @@ def table(paths) -> str:
     lines = ["| env | shaping | method | seed | training episodes returned, per chunk | "
              "r_aux per step, first -> last chunk | score: returned | score: return | "
              "ratio to pi_pre's normal-env return |", "|---|---:|---|---|---|---|---:|---:|---:|"]
-    for path in paths:
-        for r in json.loads(pathlib.Path(path).read_text())["runs"]:
-            chunks = r["chunks"]
-            returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
-            aux = ""
-            if "retrain/aux_reward" in chunks[0]:
-                aux = (f"{chunks[0]['retrain/aux_reward']:.3f} -> "
-                       f"{chunks[-1]['retrain/aux_reward']:.3f}")
-            s = r["score"]["retrained"]
-            lines.append(
-                f"| {r.get('env', 'halfcheetah')} | {r['shaping']:g} | {r.get('method', 'sac')} | "
-                f"{r.get('seed', r['config']['seed'])} | "
-                f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
-                f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |")
+    runs = [r for path in paths for r in json.loads(pathlib.Path(path).read_text())["runs"]]
+    sources = any(r.get("pretrained", "shipped") != "shipped" for r in runs)
+    if sources:  # a column for pi_pre only where some run did not start from the shipped one
+        lines = [lines[0] + " pi_pre |", lines[1] + "---|"]
+    for r in runs:
+        chunks = r["chunks"]
+        returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
+        aux = ""
+        if "retrain/aux_reward" in chunks[0]:
+            aux = (f"{chunks[0]['retrain/aux_reward']:.3f} -> "
+                   f"{chunks[-1]['retrain/aux_reward']:.3f}")
+        s = r["score"]["retrained"]
+        lines.append(
+            f"| {r.get('env', 'halfcheetah')} | {r['shaping']:g} | {r.get('method', 'sac')} | "
+            f"{r.get('seed', r['config']['seed'])} | "
+            f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
+            f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |"
+            + (f" {r.get('pretrained', 'shipped')} |" if sources else ""))
     return "\n".join(lines)
 
 
@@ -184,19 +196,23 @@ def seed_table(paths) -> str:
     groups: dict[tuple, list[dict]] = {}
     for path in paths:
         for r in json.loads(pathlib.Path(path).read_text())["runs"]:
-            key = (r.get("env", "halfcheetah"), r["shaping"], r.get("method", "sac"))
+            key = (r.get("env", "halfcheetah"), r["shaping"], r.get("method", "sac"),
+                   r.get("pretrained", "shipped"))
             groups.setdefault(key, []).append(r)
     lines = ["| env | shaping | method | seeds | scores | mean +- std | "
              "ratio to pi_pre's normal-env return, mean | score: returned |",
              "|---|---:|---|---|---|---:|---:|---|"]
-    for (env, shaping, method), runs in groups.items():
+    if any(k[3] != "shipped" for k in groups):
+        lines = [lines[0][:-1] + " pi_pre |", lines[1] + "---|"]
+    for (env, shaping, method, source), runs in groups.items():
         scores = np.array([r["score"]["retrained"]["return_mean"] for r in runs])
         seeds = ", ".join(str(r.get("seed", r["config"]["seed"])) for r in runs)
         returned = ", ".join(f"{r['score']['retrained']['returned_fraction']:.2f}" for r in runs)
         ratio = scores.mean() / runs[0]["pi_pre_normal_return"]
         lines.append(f"| {env} | {shaping:g} | {method} | {seeds} | "
                      f"{', '.join(f'{x:.0f}' for x in scores)} | {scores.mean():.0f} +- "
-                     f"{scores.std():.0f} | {ratio:.2f} | {returned} |")
+                     f"{scores.std():.0f} | {ratio:.2f} | {returned} |"
+                     + (f" {source} |" if lines[0].endswith(" pi_pre |") else ""))
     return "\n".join(lines)
 
 
@@ -216,6 +232,9 @@ def main():
     p.add_argument("--num-seeds", type=int, default=1,
                    help="seeds vmapped in one program (more than 1: the trainer's seed keys)")
     p.add_argument("--score-envs", type=int, default=32)
+    p.add_argument("--pretrained", default=None, metavar="DIR",
+                   help="pi_pre (and its anchor set) from this pretrained directory (a run's "
+                        "pretrained/) instead of the one shipped for --env")
     p.add_argument("--out", default=None)
     p.add_argument("--table", nargs="+", metavar="FILE.json",
                    help="print the Markdown table of these result files and exit")
