@@ -107,6 +107,9 @@ def run(shaping: float, method: str, args) -> list[dict]:
         num_eval_envs=args.num_eval_envs, buffer_size=args.total_env_steps,
         grad_updates_per_iteration=args.updates, seed=args.seed, num_seeds=args.num_seeds,
         retrain=dataclasses.replace(base.retrain, method=method))
+    if args.aux_alpha is not None:
+        cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
+                                                                   aux_alpha=args.aux_alpha))
     config_lib.validate(cfg)
     env = envs.make(name, "recover", cfg.episode_length)
     source = pathlib.Path(args.pretrained or checkpoint.shipped_dir(args.env))
@@ -157,6 +160,7 @@ def run(shaping: float, method: str, args) -> list[dict]:
                   f"{normal:.0f}: {s['ratio_to_pi_pre_normal_return']:.2f}")
         out.append({"env": args.env, "shaping": shaping, "method": method, "seed": seed,
                     "pretrained": args.pretrained or "shipped",
+                    "aux_alpha": cfg.retrain.aux_alpha,
                     "wall_s": wall, "chunks": rows, "score": scores,
                     "pi_pre_normal_return": normal,
                     "config": {k: v for k, v in dataclasses.asdict(cfg).items()
@@ -173,6 +177,9 @@ def table(paths) -> str:
     sources = any(r.get("pretrained", "shipped") != "shipped" for r in runs)
     if sources:  # a column for pi_pre only where some run did not start from the shipped one
         lines = [lines[0] + " pi_pre |", lines[1] + "---|"]
+    alphas = any(_aux_alpha(r) != DEFAULT_AUX_ALPHA for r in runs)
+    if alphas:  # and one for Eq. 2's alpha only where some run changed it
+        lines = [lines[0] + " aux_alpha |", lines[1] + "---:|"]
     for r in runs:
         chunks = r["chunks"]
         returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
@@ -186,8 +193,17 @@ def table(paths) -> str:
             f"{r.get('seed', r['config']['seed'])} | "
             f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
             f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |"
-            + (f" {r.get('pretrained', 'shipped')} |" if sources else ""))
+            + (f" {r.get('pretrained', 'shipped')} |" if sources else "")
+            + (f" {_aux_alpha(r):g} |" if alphas else ""))
     return "\n".join(lines)
+
+
+DEFAULT_AUX_ALPHA = config_lib.RetrainConfig().aux_alpha
+
+
+def _aux_alpha(run: dict) -> float:
+    """Eq. 2's alpha of a run; files written before --aux-alpha came used the default."""
+    return run.get("aux_alpha", DEFAULT_AUX_ALPHA)
 
 
 def seed_table(paths) -> str:
@@ -197,14 +213,18 @@ def seed_table(paths) -> str:
     for path in paths:
         for r in json.loads(pathlib.Path(path).read_text())["runs"]:
             key = (r.get("env", "halfcheetah"), r["shaping"], r.get("method", "sac"),
-                   r.get("pretrained", "shipped"))
+                   r.get("pretrained", "shipped"), _aux_alpha(r))
             groups.setdefault(key, []).append(r)
     lines = ["| env | shaping | method | seeds | scores | mean +- std | "
              "ratio to pi_pre's normal-env return, mean | score: returned |",
              "|---|---:|---|---|---|---:|---:|---|"]
-    if any(k[3] != "shipped" for k in groups):
+    sources = any(k[3] != "shipped" for k in groups)
+    if sources:
         lines = [lines[0][:-1] + " pi_pre |", lines[1] + "---|"]
-    for (env, shaping, method, source), runs in groups.items():
+    alphas = any(k[4] != DEFAULT_AUX_ALPHA for k in groups)
+    if alphas:
+        lines = [lines[0] + " aux_alpha |", lines[1] + "---:|"]
+    for (env, shaping, method, source, alpha), runs in groups.items():
         scores = np.array([r["score"]["retrained"]["return_mean"] for r in runs])
         seeds = ", ".join(str(r.get("seed", r["config"]["seed"])) for r in runs)
         returned = ", ".join(f"{r['score']['retrained']['returned_fraction']:.2f}" for r in runs)
@@ -212,7 +232,8 @@ def seed_table(paths) -> str:
         lines.append(f"| {env} | {shaping:g} | {method} | {seeds} | "
                      f"{', '.join(f'{x:.0f}' for x in scores)} | {scores.mean():.0f} +- "
                      f"{scores.std():.0f} | {ratio:.2f} | {returned} |"
-                     + (f" {source} |" if lines[0].endswith(" pi_pre |") else ""))
+                     + (f" {source} |" if sources else "")
+                     + (f" {alpha:g} |" if alphas else ""))
     return "\n".join(lines)
 
 
@@ -235,6 +256,10 @@ def main():
     p.add_argument("--pretrained", default=None, metavar="DIR",
                    help="pi_pre (and its anchor set) from this pretrained directory (a run's "
                         "pretrained/) instead of the one shipped for --env")
+    p.add_argument("--aux-alpha", type=float, default=None, metavar="ALPHA",
+                   help="retrain.aux_alpha (Eq. 2's alpha) of the runs; default: the preset's "
+                        f"({config_lib.RetrainConfig().aux_alpha:g}); the tables show it only "
+                        "where some run changed it")
     p.add_argument("--out", default=None)
     p.add_argument("--table", nargs="+", metavar="FILE.json",
                    help="print the Markdown table of these result files and exit")
