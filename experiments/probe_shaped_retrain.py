@@ -220,7 +220,7 @@ def seed_table(paths) -> str:
              "|---|---:|---|---|---|---:|---:|---|"]
     sources = any(k[3] != "shipped" for k in groups)
     if sources:
-        lines = [lines[0][:-1] + " pi_pre |", lines[1] + "---|"]
+        lines = [lines[0] + " pi_pre |", lines[1] + "---|"]
     alphas = any(k[4] != DEFAULT_AUX_ALPHA for k in groups)
     if alphas:
         lines = [lines[0] + " aux_alpha |", lines[1] + "---:|"]
