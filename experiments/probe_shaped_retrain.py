@@ -48,6 +48,7 @@ import json
 import pathlib
 import platform
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -174,12 +175,8 @@ def table(paths) -> str:
              "r_aux per step, first -> last chunk | score: returned | score: return | "
              "ratio to pi_pre's normal-env return |", "|---|---:|---|---|---|---|---:|---:|---:|"]
     runs = [r for path in paths for r in json.loads(pathlib.Path(path).read_text())["runs"]]
-    sources = any(r.get("pretrained", "shipped") != "shipped" for r in runs)
-    if sources:  # a column for pi_pre only where some run did not start from the shipped one
-        lines = [lines[0] + " pi_pre |", lines[1] + "---|"]
-    alphas = any(_aux_alpha(r) != DEFAULT_AUX_ALPHA for r in runs)
-    if alphas:  # and one for Eq. 2's alpha only where some run changed it
-        lines = [lines[0] + " aux_alpha |", lines[1] + "---:|"]
+    extra = _optional_columns(runs)
+    lines = _with_headers(lines, extra)
     for r in runs:
         chunks = r["chunks"]
         returned = ", ".join(f"{c['train/returned_fraction']:.0%}" for c in chunks)
@@ -193,8 +190,7 @@ def table(paths) -> str:
             f"{r.get('seed', r['config']['seed'])} | "
             f"{returned} | {aux} | {s['returned_fraction']:.2f} | {s['return_mean']:.0f} +- "
             f"{s['return_std']:.0f} | {s['ratio_to_pi_pre_normal_return']:.2f} |"
-            + (f" {r.get('pretrained', 'shipped')} |" if sources else "")
-            + (f" {_aux_alpha(r):g} |" if alphas else ""))
+            + _cells(r, extra))
     return "\n".join(lines)
 
 
@@ -206,6 +202,34 @@ def _aux_alpha(run: dict) -> float:
     return run.get("aux_alpha", DEFAULT_AUX_ALPHA)
 
 
+def _pretrained(run: dict) -> str:
+    """The pi_pre a run started from; files written before --pretrained came used the shipped."""
+    return run.get("pretrained", "shipped")
+
+
+def _optional_columns(runs: list[dict]) -> list[tuple[str, str, Callable[[dict], str]]]:
+    """The columns both tables add only where some run left a default: pi_pre where some run did
+    not start from the shipped one, aux_alpha where some run changed Eq. 2's alpha. Each is
+    (header, Markdown alignment, the cell of a run)."""
+    columns = []
+    if any(_pretrained(r) != "shipped" for r in runs):
+        columns.append(("pi_pre", "---", _pretrained))
+    if any(_aux_alpha(r) != DEFAULT_AUX_ALPHA for r in runs):
+        columns.append(("aux_alpha", "---:", lambda r: f"{_aux_alpha(r):g}"))
+    return columns
+
+
+def _with_headers(lines: list[str], columns) -> list[str]:
+    """A table's header and alignment lines with the optional columns appended."""
+    return [lines[0] + "".join(f" {name} |" for name, _, _ in columns),
+            lines[1] + "".join(f"{align}|" for _, align, _ in columns)]
+
+
+def _cells(run: dict, columns) -> str:
+    """A run's cells in the optional columns, to append to its row."""
+    return "".join(f" {cell(run)} |" for _, _, cell in columns)
+
+
 def seed_table(paths) -> str:
     """The Markdown table of the scores over seeds: one row per (env, shaping, method) across the
     runs of the probe's JSON files, in the order first met, with the mean and population std."""
@@ -213,27 +237,21 @@ def seed_table(paths) -> str:
     for path in paths:
         for r in json.loads(pathlib.Path(path).read_text())["runs"]:
             key = (r.get("env", "halfcheetah"), r["shaping"], r.get("method", "sac"),
-                   r.get("pretrained", "shipped"), _aux_alpha(r))
+                   _pretrained(r), _aux_alpha(r))
             groups.setdefault(key, []).append(r)
     lines = ["| env | shaping | method | seeds | scores | mean +- std | "
              "ratio to pi_pre's normal-env return, mean | score: returned |",
              "|---|---:|---|---|---|---:|---:|---|"]
-    sources = any(k[3] != "shipped" for k in groups)
-    if sources:
-        lines = [lines[0] + " pi_pre |", lines[1] + "---|"]
-    alphas = any(k[4] != DEFAULT_AUX_ALPHA for k in groups)
-    if alphas:
-        lines = [lines[0] + " aux_alpha |", lines[1] + "---:|"]
-    for (env, shaping, method, source, alpha), runs in groups.items():
+    extra = _optional_columns([r for runs in groups.values() for r in runs])
+    lines = _with_headers(lines, extra)
+    for (env, shaping, method, _, _), runs in groups.items():  # pi_pre, alpha: one per group
         scores = np.array([r["score"]["retrained"]["return_mean"] for r in runs])
         seeds = ", ".join(str(r.get("seed", r["config"]["seed"])) for r in runs)
         returned = ", ".join(f"{r['score']['retrained']['returned_fraction']:.2f}" for r in runs)
         ratio = scores.mean() / runs[0]["pi_pre_normal_return"]
         lines.append(f"| {env} | {shaping:g} | {method} | {seeds} | "
                      f"{', '.join(f'{x:.0f}' for x in scores)} | {scores.mean():.0f} +- "
-                     f"{scores.std():.0f} | {ratio:.2f} | {returned} |"
-                     + (f" {source} |" if sources else "")
-                     + (f" {alpha:g} |" if alphas else ""))
+                     f"{scores.std():.0f} | {ratio:.2f} | {returned} |" + _cells(runs[0], extra))
     return "\n".join(lines)
 
 
