@@ -126,6 +126,21 @@ def test_presets_pick_size_from_devices():
     assert demo.num_envs < config_lib.preset("ant", "full").num_envs
 
 
+def test_full_hopper_training_phase_takes_one_update_per_4_env_steps():
+    """The Hopper's training-phase row (_TRAIN_FULL) applies to its training phase only."""
+    def updates_per_env_step(cfg):
+        return cfg.grad_updates_per_iteration / (cfg.num_envs * cfg.unroll_length)
+
+    train_cfg = config_lib.preset("hopper", "full", "train")
+    assert updates_per_env_step(train_cfg) == 1 / 4
+    assert (train_cfg.num_envs, train_cfg.batch_size) == (128, 256)
+    recover = config_lib.preset("hopper", "full", "recover")
+    assert (recover.num_envs, recover.batch_size, recover.grad_updates_per_iteration) == \
+        (2048, 4096, 8)
+    walker = config_lib.preset("walker2d", "full", "train")
+    assert updates_per_env_step(walker) == 8 / 2048
+
+
 def _cli(*args, timeout=900):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run([sys.executable, "-m", "srlar_jax.train", *args], capture_output=True,
