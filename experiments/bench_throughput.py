@@ -30,7 +30,8 @@ rewritten after each section so that a run cut short keeps what it finished:
 2. SAC training throughput on our training-phase Ant at the same settings: Brax's own trainer
    (`brax.training.agents.sac.train.train`) against ours (`srlar_jax.train`), for --sac-steps
    env steps each: time to the first training step, steady env steps/s and the final eval
-   return. Our trainer can also be timed with several vmapped seeds (--seeds 1 2).
+   return. Ours starts as the CLI does, its chunk program compiling in a thread beside init
+   and the prefill (`compile_beside_init`; result files without it compiled after init). Our trainer can also be timed with several vmapped seeds (--seeds 1 2).
 3. Peak device memory (`memory_stats()`, where the backend reports it; None on a CPU). The peak
    is process-wide and only grows, so the snapshot after each section bounds everything run
    up to that point.
@@ -388,12 +389,15 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     init, chunk = train_lib.compiled_seed_functions(trainer)
     keys = train_lib.seed_keys(cfg)
     t1 = time.perf_counter()
+    # Started as the CLI starts a run: the chunk program compiles in a thread beside init's
+    # compile and the prefill, so the first step waits for the longer of the two.
+    compiling = cli._BackgroundCompile((chunk, (jax.eval_shape(init, keys),)))
     rs = jax.block_until_ready(init(keys))  # compile + prefill
     t2 = time.perf_counter()
-    chunk = chunk.lower(rs).compile()
+    chunk, t_compile = compiling.result()
     t3 = time.perf_counter()
     log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init + prefill {t2 - t1:.1f}s, "
-        f"compile {t3 - t2:.1f}s")
+        f"compile {t_compile:.1f}s (beside init); first training step at {t3 - t0:.1f}s")
     chunks = []
     for c in range(cfg.num_chunks):
         tc = time.perf_counter()
@@ -418,8 +422,8 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     del rs
     return {"num_seeds": num_seeds, "method": method,
             "encoder_update_every": encoder_update_every, "config": dataclasses.asdict(cfg),
-            "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t3 - t2,
-            "time_to_first_step": t3 - t0, "total_seconds": total,
+            "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
+            "compile_beside_init": True, "time_to_first_step": t3 - t0, "total_seconds": total,
             "steady_env_steps_per_second": steady,
             "steady_env_steps_per_second_per_seed": steady / num_seeds,
             "final_eval_return": float(np.mean(chunks[-1]["eval_return"])),
