@@ -34,7 +34,12 @@ rewritten after each section so that a run cut short keeps what it finished:
    and the prefill (`compile_beside_init`; result files without it compiled after init). Our trainer can also be timed with several vmapped seeds (--seeds 1 2).
 3. Peak device memory (`memory_stats()`, where the backend reports it; None on a CPU). The peak
    is process-wide and only grows, so the snapshot after each section bounds everything run
-   up to that point.
+   up to that point. Per trainer row, the memory its chunk program holds while it runs
+   (XLA's memory analysis of the compiled program).
+
+The trainer table also gives each row's steady env steps/s per seed over the physics limit of
+section 1 (our Ant's raw stepping at the same num_envs), where that was measured.
+`--table JSON` prints the tables of a result file again (e.g. after the table changed).
 """
 
 from __future__ import annotations
@@ -130,6 +135,18 @@ def release_memory() -> None:
 
 def _gib(n) -> str:
     return "n/a" if n is None else f"{n / 2**30:.2f} GiB"
+
+
+def program_memory_bytes(compiled) -> int | None:
+    """Device memory a compiled program needs while it runs: its arguments (the run state,
+    replay buffer included), outputs and scratch, less the outputs that reuse argument
+    buffers; None where the backend gives no memory analysis."""
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes
+                   + m.temp_size_in_bytes - m.alias_size_in_bytes)
+    except Exception:  # backends without it raise or return None
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,6 +413,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
     t3 = time.perf_counter()
+    program_bytes = program_memory_bytes(chunk)
     log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init + prefill {t2 - t1:.1f}s, "
         f"compile {t_compile:.1f}s (beside init); first training step at {t3 - t0:.1f}s")
     chunks = []
@@ -423,7 +441,8 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     return {"num_seeds": num_seeds, "method": method,
             "encoder_update_every": encoder_update_every, "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
-            "compile_beside_init": True, "time_to_first_step": t3 - t0, "total_seconds": total,
+            "compile_beside_init": True, "time_to_first_step": t3 - t0,
+            "program_memory_bytes": program_bytes, "total_seconds": total,
             "steady_env_steps_per_second": steady,
             "steady_env_steps_per_second_per_seed": steady / num_seeds,
             "final_eval_return": float(np.mean(chunks[-1]["eval_return"])),
@@ -448,20 +467,41 @@ def env_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def sac_table(brax: dict | None, ours: list[dict]) -> str:
-    lines = ["| method | env steps/s | ratio to Brax SAC | time to first step (s) | "
-             "total (s) | final eval return |", "|---|---:|---:|---:|---:|---:|"]
+def physics_limit(env_rows: list[dict] | None, num_envs: int) -> float | None:
+    """Raw env steps/s of our Ant model at `num_envs` (section 1), if that was measured."""
+    for r in env_rows or []:
+        if r["task"] == "ant" and r["num_envs"] == num_envs:
+            return r["ours"].get("steps_per_second")
+    return None
+
+
+def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None) -> str:
+    """The trainers' rows. `physics`: raw env steps/s of our Ant at the trainers' num_envs
+    (`physics_limit`); each row's env steps/s per seed is divided by it."""
+    lines = ["| method | env steps/s | ratio to Brax SAC | ratio to physics limit (per seed) | "
+             "time to first step (s) | total (s) | program memory | final eval return |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     base = brax.get("steady_env_steps_per_second") if brax else None
+
+    def of_physics(sps):
+        return sps / physics if sps and physics else None
+
     if brax is not None:
         if "error" in brax:
-            lines.append(f"| Brax SAC (our Ant) | failed: {brax['error'][:60]} | | | | |")
+            lines.append(f"| Brax SAC (our Ant) | failed: {brax['error'][:60]} | | | | | | |")
         else:
             lines.append(
                 f"| Brax SAC (our Ant) | {_fmt(base, ',.0f')} | 1.00 | "
+                f"{_fmt(of_physics(base), '.2f')} | "
                 f"{_fmt(brax['time_to_first_step_estimate'])} (est.; first callback "
                 f"{_fmt(brax['time_to_first_callback'])}) | {_fmt(brax['total_seconds'])} | "
-                f"{_fmt(brax['final_eval_return'])} |")
-    notes = ["env steps/s: steady rate after the first training segment, evals included."]
+                f"n/a | {_fmt(brax['final_eval_return'])} |")
+    notes = ["env steps/s: steady rate after the first training segment, evals included; "
+             "with several seeds, the sum over seeds.",
+             "physics limit: raw stepping of our Ant at the same num_envs (random actions, "
+             + ("section 1)." if physics else "not measured in this run).")]
+    notes.append("program memory: what one chunk program holds while it runs (arguments with "
+                 "the replay buffer, outputs, scratch), from XLA's memory analysis.")
     if brax is not None and "error" not in brax:
         notes.append(f"Brax's own training/sps over those epochs (evals excluded): "
                      f"{_fmt(brax['steady_training_sps_brax'], ',.0f')}; Brax's time to first "
@@ -473,14 +513,33 @@ def sac_table(brax: dict | None, ours: list[dict]) -> str:
             what += f" (encoder every {r['encoder_update_every']} updates)"
         if "error" in r:
             lines.append(f"| {what}, {r['num_seeds']} seed(s) | failed: "
-                         f"{r['error'][:60]} | | | | |")
+                         f"{r['error'][:60]} | | | | | | |")
             continue
         sps = r["steady_env_steps_per_second"]
         ratio = sps / base if base else None
+        memory = r.get("program_memory_bytes")  # absent from files of before session 36
         lines.append(f"| {what}, {r['num_seeds']} seed(s) | {_fmt(sps, ',.0f')} | "
-                     f"{_fmt(ratio, '.2f')} | {_fmt(r['time_to_first_step'])} | "
-                     f"{_fmt(r['total_seconds'])} | {_fmt(r['final_eval_return'])} |")
+                     f"{_fmt(ratio, '.2f')} | {_fmt(of_physics(sps / r['num_seeds']), '.2f')} | "
+                     f"{_fmt(r['time_to_first_step'])} | {_fmt(r['total_seconds'])} | "
+                     f"{'n/a' if memory is None else _gib(memory)} | "
+                     f"{_fmt(r['final_eval_return'])} |")
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes)
+
+
+def report(result: dict) -> str:
+    """The Markdown tables of a result (as main builds it, or as --out wrote it)."""
+    a, tables = result["args"], []
+    if "env_steps" in result:
+        tables.append("### Raw env-step throughput (random actions)\n\n"
+                      + env_table(result["env_steps"]))
+    brax, ours = result.get("brax_sac"), result.get("our_sac", [])
+    if brax is not None or ours:
+        what = "SAC and SRL-AR retraining" if a["srlar_seeds"] else "SAC on our training-phase"
+        tables.append(f"### {what} Ant, {a['sac_steps']:,} env steps, {a['sac_num_envs']} envs, "
+                      f"batch {a['sac_batch']} x {a['grad_updates']} updates\n\n"
+                      + sac_table(brax, ours, physics_limit(result.get("env_steps"),
+                                                            a["sac_num_envs"])))
+    return "\n\n".join(tables)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -490,7 +549,10 @@ def sac_table(brax: dict | None, ours: list[dict]) -> str:
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file the results are written to.")
+    p.add_argument("--out", help="JSON file the results are written to (required unless "
+                                 "--table).")
+    p.add_argument("--table", metavar="JSON",
+                   help="Print the Markdown tables of a result file this script wrote, and exit.")
     g = p.add_argument_group("raw env-step throughput")
     g.add_argument("--env-sizes", "--envs-sizes", type=int, nargs="+",
                    default=[1024, 4096, 16384], help="num_envs values timed for ant.")
@@ -538,11 +600,18 @@ def parse_args(argv=None):
                         "--grad-updates: once an iteration).")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if not (args.out or args.table):
+        p.error("--out is required (or --table JSON to print a result file's tables)")
+    return args
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.table:
+        with open(args.table) as f:
+            print(report(json.load(f)))
+        return 0
     shims = install_jax_shims()
     dev = jax.devices()[0]
     result = {
@@ -604,16 +673,7 @@ def main(argv=None) -> int:
     peak = (memory_snapshot() or {}).get("peak_bytes_in_use")
     result["peak_memory_bytes"] = peak
 
-    tables = []
-    if "env_steps" in result:
-        tables.append("### Raw env-step throughput (random actions)\n\n"
-                      + env_table(result["env_steps"]))
-    if brax_res is not None or ours_res:
-        what = "SAC and SRL-AR retraining" if args.srlar_seeds else "SAC on our training-phase"
-        tables.append(f"### {what} Ant, {args.sac_steps:,} env steps, "
-                      f"{args.sac_num_envs} envs, batch {args.sac_batch} x {args.grad_updates} "
-                      "updates\n\n" + sac_table(brax_res, ours_res))
-    result["markdown"] = "\n\n".join(tables)
+    result["markdown"] = report(result)
 
     save()
     print(json.dumps(result, indent=2, default=str))
