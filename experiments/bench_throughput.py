@@ -479,9 +479,10 @@ def physics_limit(env_rows: list[dict] | None, num_envs: int) -> float | None:
 def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None) -> str:
     """The trainers' rows. `physics`: raw env steps/s of our Ant at the trainers' num_envs
     (`physics_limit`); each row's env steps/s per seed is divided by it."""
-    lines = ["| method | env steps/s | ratio to Brax SAC | ratio to physics limit (per seed) | "
-             "time to first step (s) | total (s) | program memory | final eval return |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    columns = ["method", "env steps/s", "ratio to Brax SAC", "ratio to physics limit (per seed)",
+               "time to first step (s)", "total (s)", "program memory", "final eval return"]
+    lines = ["| " + " | ".join(columns) + " |", "|---|" + "---:|" * (len(columns) - 1)]
+    empty = " |" * (len(columns) - 2)  # a failed row: name, error, then empty cells
     base = brax.get("steady_env_steps_per_second") if brax else None
 
     def of_physics(sps):
@@ -489,7 +490,7 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
 
     if brax is not None:
         if "error" in brax:
-            lines.append(f"| Brax SAC (our Ant) | failed: {brax['error'][:60]} | | | | | | |")
+            lines.append(f"| Brax SAC (our Ant) | failed: {brax['error'][:60]} |{empty}")
         else:
             lines.append(
                 f"| Brax SAC (our Ant) | {_fmt(base, ',.0f')} | 1.00 | "
@@ -500,9 +501,9 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
     notes = ["env steps/s: steady rate after the first training segment, evals included; "
              "with several seeds, the sum over seeds.",
              "physics limit: raw stepping of our Ant at the same num_envs (random actions, "
-             + ("section 1)." if physics else "not measured in this run).")]
-    notes.append("program memory: what one chunk program holds while it runs (arguments with "
-                 "the replay buffer, outputs, scratch), from XLA's memory analysis.")
+             + ("section 1)." if physics else "not measured in this run)."),
+             "program memory: what one chunk program holds while it runs (arguments with the "
+             "replay buffer, outputs, scratch), from XLA's memory analysis."]
     if brax is not None and "error" not in brax:
         notes.append(f"Brax's own training/sps over those epochs (evals excluded): "
                      f"{_fmt(brax['steady_training_sps_brax'], ',.0f')}; Brax's time to first "
@@ -514,7 +515,7 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
             what += f" (encoder every {r['encoder_update_every']} updates)"
         if "error" in r:
             lines.append(f"| {what}, {r['num_seeds']} seed(s) | failed: "
-                         f"{r['error'][:60]} | | | | | | |")
+                         f"{r['error'][:60]} |{empty}")
             continue
         sps = r["steady_env_steps_per_second"]
         ratio = sps / base if base else None
