@@ -396,7 +396,11 @@ def our_config(args, num_seeds: int, method: str = "sac", encoder_update_every: 
                       policy_hidden=tuple(args.hidden), critic_hidden=tuple(args.hidden)))
 
 
-def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1) -> dict:
+def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1,
+                  xla_options: dict | None = None) -> dict:
+    """Our trainer at the benchmark's settings, started as the CLI starts a run; its programs
+    compiled with `xla_options` (XLA options of ours alone: Brax's trainer keeps the
+    defaults), None for the defaults."""
     from srlar_jax import cli, train as train_lib
 
     cfg = our_config(args, num_seeds, method, encoder_update_every)
@@ -409,7 +413,9 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     t1 = time.perf_counter()
     # Started as the CLI starts a run: the chunk program compiles in a thread beside init's
     # compile and the prefill, so the first step waits for the longer of the two.
-    compiling = cli._BackgroundCompile((chunk, (jax.eval_shape(init, keys),)))
+    compiling = cli._BackgroundCompile((chunk, (jax.eval_shape(init, keys),)),
+                                       compiler_options=xla_options or None)
+    init = init.lower(keys).compile(xla_options or None)
     rs = jax.block_until_ready(init(keys))  # compile + prefill
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
@@ -440,7 +446,8 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
         steady = steps0 * num_seeds / chunks[0]["seconds"]
     del rs
     return {"num_seeds": num_seeds, "method": method,
-            "encoder_update_every": encoder_update_every, "config": dataclasses.asdict(cfg),
+            "encoder_update_every": encoder_update_every, "xla_options": xla_options or {},
+            "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
             "compile_beside_init": True, "time_to_first_step": t3 - t0,
             "program_memory_bytes": program_bytes, "total_seconds": total,
@@ -513,6 +520,8 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
                 else f"srlar_jax {r['method']} retraining")
         if r.get("encoder_update_every", 1) != 1:
             what += f" (encoder every {r['encoder_update_every']} updates)"
+        if r.get("xla_options"):
+            what += " (XLA " + ", ".join(f"{k}={v}" for k, v in r["xla_options"].items()) + ")"
         if "error" in r:
             lines.append(f"| {what}, {r['num_seeds']} seed(s) | failed: "
                          f"{r['error'][:60]} |{empty}")
@@ -600,6 +609,11 @@ def parse_args(argv=None):
                    help="retrain.encoder_update_every of the SRL-AR runs: each value is timed "
                         "at each of --srlar-seeds (1: the encoder steps on every SAC update; "
                         "--grad-updates: once an iteration).")
+    g.add_argument("--our-xla-options", type=json.loads, nargs="+", default=[{}],
+                   metavar="JSON",
+                   help="XLA options of our programs alone, as JSON objects: each of our runs "
+                        "is timed once with each (Brax's trainer keeps the defaults), e.g. "
+                        "'{}' '{\"xla_gpu_enable_command_buffer\": \"FUSION,CUBLAS,WHILE\"}'.")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     args = p.parse_args(argv)
@@ -655,19 +669,22 @@ def main(argv=None) -> int:
         save()
     runs = ([("sac", n, 1) for n in args.seeds] if not args.skip_our_sac else []) + [
         ("srlar", n, k) for n in args.srlar_seeds for k in args.srlar_encoder_update_every]
-    for method, n, k in runs:
-        log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, {n} seed(s)"
-            + (f", encoder stepping every {k} updates" if k != 1 else ""))
-        try:
-            r = bench_our_sac(args, n, method, k)
-        except Exception as e:
-            r = {"num_seeds": n, "method": method, "encoder_update_every": k,
-                 "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
-            log(f"  FAILED: {r['traceback']}")
-        ours_res.append(r)
-        release_memory()
-        result["memory"][f"after_our_{method}_{n}_seeds" + (f"_enc{k}" if k != 1 else "")] = \
-            memory_snapshot()
+    for x, xla in enumerate(args.our_xla_options):
+        for method, n, k in runs:
+            log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, "
+                f"{n} seed(s)" + (f", encoder stepping every {k} updates" if k != 1 else "")
+                + (f", XLA options {xla}" if xla else ""))
+            try:
+                r = bench_our_sac(args, n, method, k, xla)
+            except Exception as e:
+                r = {"num_seeds": n, "method": method, "encoder_update_every": k,
+                     "xla_options": xla, "error": f"{type(e).__name__}: {e}",
+                     "traceback": traceback.format_exc()}
+                log(f"  FAILED: {r['traceback']}")
+            ours_res.append(r)
+            release_memory()
+            result["memory"][f"after_our_{method}_{n}_seeds" + (f"_enc{k}" if k != 1 else "")
+                             + (f"_xla{x}" if xla else "")] = memory_snapshot()
         result["our_sac"] = ours_res
         save()
 

@@ -308,9 +308,11 @@ class _BackgroundCompile:
     the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
     not one per program: beside init's compile and the prefill, a third concurrent compile
     slowed the first training step on a 2-core CPU (session 12). A daemon thread, so a run
-    refused meanwhile (a bad checkpoint) exits at once instead of after the compile."""
+    refused meanwhile (a bad checkpoint) exits at once instead of after the compile.
+    `compiler_options`: XLA options of these programs alone (`Lowered.compile`'s argument,
+    e.g. {"xla_gpu_enable_command_buffer": "..."}), None for the defaults."""
 
-    def __init__(self, *programs):
+    def __init__(self, *programs, compiler_options: dict | None = None):
         self._out = [None] * len(programs)
         self._done = [threading.Event() for _ in programs]
 
@@ -318,7 +320,8 @@ class _BackgroundCompile:
             for i, (fn, args) in enumerate(programs):
                 t = time.time()
                 try:
-                    self._out[i] = (fn.lower(*args).compile(), time.time() - t)
+                    self._out[i] = (fn.lower(*args).compile(compiler_options),
+                                    time.time() - t)
                 except BaseException as e:  # re-raised in the main thread by result()
                     self._out[i] = e
                 self._done[i].set()

@@ -197,32 +197,35 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             b = batch.obs.shape[0]
             pool_bins = _pool_bins(rstate, batch)
 
-            if train_encoder:
-                # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows:
-                # without the anchors, early retraining batches (all OOD, return ~0) hold no
-                # B+ pair. The rows are encoded once; their first b embeddings, phi(s, a) of
-                # the batch under the encoder before this step, also give r_aux below.
-                rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
-                e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
-                e_act = jnp.concatenate([batch.action, aset.action[rows]])
-                e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
-                e_pos = abstraction.is_positive(e_bins, K, P)
-                perm = jax.random.permutation(k_pair, 2 * b)
-                (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(
-                    contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos)
-                phi = e_phi[:b]
-                updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
-                rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
-                                        encoder_opt_state=opt_state)
-                enc_metrics = {"encoder/loss": enc_loss, **enc_m}
-            else:
-                enc_metrics = {}
-                phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs),
-                                    batch.action)
+            # The scope names the step's kernels in a profile (experiments/trace_chunk.py).
+            with jax.named_scope("encoder_update" if train_encoder else "encoder_forward"):
+                if train_encoder:
+                    # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows:
+                    # without the anchors, early retraining batches (all OOD, return ~0) hold no
+                    # B+ pair. The rows are encoded once; their first b embeddings, phi(s, a) of
+                    # the batch under the encoder before this step, also give r_aux below.
+                    rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
+                    e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
+                    e_act = jnp.concatenate([batch.action, aset.action[rows]])
+                    e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
+                    e_pos = abstraction.is_positive(e_bins, K, P)
+                    perm = jax.random.permutation(k_pair, 2 * b)
+                    (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(
+                        contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos)
+                    phi = e_phi[:b]
+                    updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
+                    rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
+                                            encoder_opt_state=opt_state)
+                    enc_metrics = {"encoder/loss": enc_loss, **enc_m}
+                else:
+                    enc_metrics = {}
+                    phi = encoder.apply(params["encoder"], normalize(sac_state, batch.obs),
+                                        batch.action)
 
             # r_aux from the encoder before this step (`params`).
-            r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=phi,
-                                    key=k_anchor)
+            with jax.named_scope("aux_reward"):
+                r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=phi,
+                                        key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
@@ -243,7 +246,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             aset = rstate.anchor_set
             kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                     aset.obs.shape[0])]
-        sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
+        with jax.named_scope("sac_update"):
+            sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
     return Retrainer(init, label_returns, observe_returns, update, aux_rewards, encoder,

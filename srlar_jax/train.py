@@ -223,7 +223,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         if recover:
             sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key, train_encoder)
         else:
-            sac_state, m = sac.update(sac_state, batch, key)
+            with jax.named_scope("sac_update"):
+                sac_state, m = sac.update(sac_state, batch, key)
         if use_sero and recover:
             m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
         return (sac_state, rstate), m
@@ -339,12 +340,17 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     def iteration(carry, _):
         rs, start = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
-        env_state, episodes, trs, fin, _ = collect(rs.sac, rs.env_state, rs.episodes, start,
-                                                   k_col, random_actions=False)
-        sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
-                                               k_store)
-        batches = sample(buf, k_sample)
-        (sac_state, rstate), step_metrics = updates(sac_state, rstate, batches, k_upd)
+        # The scopes name the stages in a profile's kernels (experiments/trace_chunk.py).
+        with jax.named_scope("collect"):
+            env_state, episodes, trs, fin, _ = collect(rs.sac, rs.env_state, rs.episodes,
+                                                       start, k_col, random_actions=False)
+        with jax.named_scope("store"):
+            sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
+                                                   k_store)
+        with jax.named_scope("sample"):
+            batches = sample(buf, k_sample)
+        with jax.named_scope("updates"):
+            (sac_state, rstate), step_metrics = updates(sac_state, rstate, batches, k_upd)
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         return (rs, start), (step_metrics, fin)

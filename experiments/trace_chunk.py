@@ -1,0 +1,250 @@
+"""Where a training iteration's time goes on the device: a profiler trace of one training
+chunk, its kernels summed by the stage whose named scope launched them.
+
+    python3 experiments/trace_chunk.py --out $OUT/trace.json           # one GPU, bench settings
+    python experiments/trace_chunk.py --num-envs 8 --batch 64 --hidden 32 32 --iterations 3 \
+        --min-replay-size 64 --max-replay-size 4096 --out /tmp/trace.json   # CPU smoke test
+
+For each variant (--variants: the training phase's SAC, and SRL-AR retraining from the shipped
+Ant pi_pre with the encoder on every update) and each set of XLA options (--xla-options, JSON
+objects; `{}` is XLA's defaults), it builds our trainer at `bench_throughput.py`'s settings
+(Ant, 2048 envs, batch 4096, 8 updates an iteration, one seed), compiles its training chunk
+(`train.compiled_chunk_parts`, no evaluation) of --iterations iterations, runs it once to warm
+up, times --repeats runs, then runs it once more under `jax.profiler.trace` and reads the trace:
+
+- device busy time: the union of the intervals in which a kernel (or copy) runs on the GPU,
+  against the wall time of the traced call: a busy fraction well below 1 means the GPU waits
+  between kernels (launch overhead), near 1 that the kernels themselves take the time;
+- kernels per iteration, and each kernel's mean length;
+- the kernels' time by stage: the named scopes of `train.py` (collect, with the physics
+  `pipeline_step` apart, store, sample, and in the updates sac_update) and `retrain.py`
+  (encoder_update, encoder_forward, aux_reward), read from each kernel's XLA op name;
+- the 25 kernels that take the most time.
+
+On a CPU the trace holds no device stream, so only the wall times mean something there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import pathlib
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import bench_throughput as bench  # noqa: E402
+
+# Innermost first: a kernel belongs to the first of these its op name holds.
+SCOPES = ("encoder_update", "encoder_forward", "aux_reward", "sac_update", "pipeline_step",
+          "collect", "store", "sample", "updates")
+
+
+def _event_text(ev: dict) -> str:
+    """Every string of a trace event (its name and args), where the XLA op name may be."""
+    parts = [ev.get("name", "")]
+    parts += [v for v in (ev.get("args") or {}).values() if isinstance(v, str)]
+    return " ".join(parts)
+
+
+def scope_of(text: str) -> str:
+    for s in SCOPES:
+        if s in text:
+            return "collect/" + s if s == "pipeline_step" else s
+    return "other"
+
+
+def _union_length(intervals) -> float:
+    total, end = 0.0, -float("inf")
+    for a, b in sorted(intervals):
+        if b <= end:
+            continue
+        total += b - max(a, end)
+        end = b
+    return total
+
+
+def read_trace(trace_dir: str, iterations: int, wall_seconds: float) -> dict:
+    """The device's kernels of the one traced call (perfetto JSON), summed."""
+    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not path:
+        return {"error": f"no perfetto_trace.json.gz under {trace_dir}"}
+    with gzip.open(path[0]) as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    names, threads = {}, {}
+    for ev in events:
+        if ev.get("ph") == "M" and ev.get("name") == "process_name":
+            names[ev["pid"]] = ev["args"]["name"]
+        if ev.get("ph") == "M" and ev.get("name") == "thread_name":
+            threads[(ev["pid"], ev.get("tid"))] = ev["args"]["name"]
+    device_pids = {p for p, n in names.items() if "GPU" in n or "/device:" in n}
+    kernels = [ev for ev in events if ev.get("ph") == "X" and ev.get("pid") in device_pids
+               and "dur" in ev]
+    out = {"processes": {str(k): v for k, v in names.items()},
+           "device_threads": dict(collections.Counter(
+               threads.get((e["pid"], e.get("tid")), str(e.get("tid"))) for e in kernels)),
+           "num_device_events": len(kernels), "sample_events": kernels[:12]}
+    # The device process holds its streams' kernels and copies ("Stream #N...") and, on lines
+    # of their own, the same time again grouped as XLA ops and modules: each line is summed
+    # apart, the streams' lines together.
+    lines = collections.defaultdict(list)
+    for e in kernels:
+        t = threads.get((e["pid"], e.get("tid")), "")
+        lines["streams" if "Stream" in t or not t else t].append(e)
+    out["lines"] = {line: summarize(evs, iterations, wall_seconds)
+                    for line, evs in lines.items()}
+    return out
+
+
+def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
+    """The events of one trace line (or the streams together), per iteration, by scope."""
+    busy_us = _union_length((e["ts"], e["ts"] + e["dur"]) for e in evs)
+    span_us = max(e["ts"] + e["dur"] for e in evs) - min(e["ts"] for e in evs)
+    by_scope, count_scope = collections.Counter(), collections.Counter()
+    by_name = collections.defaultdict(lambda: [0.0, 0, ""])
+    for e in evs:
+        s = scope_of(_event_text(e))
+        by_scope[s] += e["dur"]
+        count_scope[s] += 1
+        row = by_name[e["name"]]
+        row[0] += e["dur"]
+        row[1] += 1
+        row[2] = s
+    event_us = sum(by_scope.values())
+    return {
+        "wall_ms_per_iteration": 1e3 * wall_seconds / iterations,
+        "span_ms_per_iteration": span_us / 1e3 / iterations,
+        "busy_ms_per_iteration": busy_us / 1e3 / iterations,
+        "busy_fraction_of_wall": busy_us / 1e6 / wall_seconds,
+        "events_per_iteration": len(evs) / iterations,
+        "summed_ms_per_iteration": event_us / 1e3 / iterations,
+        "mean_event_us": event_us / len(evs),
+        "by_scope": {s: {"ms_per_iteration": us / 1e3 / iterations,
+                         "share": us / event_us,
+                         "events_per_iteration": count_scope[s] / iterations}
+                     for s, us in by_scope.most_common()},
+        "top": [{"name": n, "ms_per_iteration": v[0] / 1e3 / iterations,
+                 "calls_per_iteration": v[1] / iterations, "scope": v[2]}
+                for n, v in sorted(by_name.items(), key=lambda kv: -kv[1][0])[:25]],
+    }
+
+
+def trace_variant(args, method: str, xla: dict) -> dict:
+    from srlar_jax import cli, train as train_lib
+
+    bargs = bench.parse_args([
+        "--out", "unused", "--sac-num-envs", str(args.num_envs), "--sac-batch", str(args.batch),
+        "--grad-updates", str(args.grad_updates), "--min-replay-size", str(args.min_replay_size),
+        "--max-replay-size", str(args.max_replay_size), "--num-evals", "2",
+        "--hidden", *map(str, args.hidden)])
+    cfg = bench.our_config(bargs, 1, method, 1)
+    spi = cfg.steps_per_iteration
+    cfg = dataclasses.replace(cfg, total_env_steps=(cfg.prefill_iterations + args.iterations) * spi)
+    assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
+    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+               if cfg.phase == "recover" else None)
+    trainer = train_lib.make_trainer(cfg, initial)
+    init, _ = train_lib.compiled_seed_functions(trainer)
+    chunk, _ = train_lib.compiled_chunk_parts(trainer)
+    keys = train_lib.seed_keys(cfg)
+    t0 = time.perf_counter()
+    init = init.lower(keys).compile(xla or None)
+    rs = jax.block_until_ready(init(keys))
+    t1 = time.perf_counter()
+    chunk = chunk.lower(rs).compile(xla or None)
+    t2 = time.perf_counter()
+    bench.log(f"  {method} {xla or 'defaults'}: init + prefill {t1 - t0:.1f}s, train chunk "
+              f"compile {t2 - t1:.1f}s")
+    rs, m, _ = jax.block_until_ready(chunk(rs))  # warm-up
+    times = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        rs, m, _ = jax.block_until_ready(chunk(rs))
+        times.append(time.perf_counter() - t)
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            t = time.perf_counter()
+            rs, m, _ = jax.block_until_ready(chunk(rs))
+            traced = time.perf_counter() - t
+        trace = read_trace(d, args.iterations, traced)
+        found = glob.glob(os.path.join(d, "**", "perfetto_trace.json.gz"), recursive=True)
+        if args.keep_trace and found and os.path.getsize(found[0]) < 15 * 2**20:
+            name = f"trace-{method}" + ("" if not xla else f"-{len(os.listdir(args.keep_trace))}")
+            shutil.copy(found[0], os.path.join(args.keep_trace, name + ".json.gz"))
+    med = statistics.median(times)
+    finite = bool(np.all(np.isfinite(np.asarray(m["sac/critic_loss"]))))
+    st = trace.get("lines", {}).get("streams", {})
+    bench.log(f"  {method} {xla or 'defaults'}: {1e3 * med / args.iterations:.2f} ms an "
+              f"iteration untraced ({cfg.steps_per_iteration * args.iterations / med:,.0f} env "
+              f"steps/s), traced {1e3 * traced / args.iterations:.2f}; device busy "
+              f"{st.get('busy_ms_per_iteration', float('nan')):.2f} ms, "
+              f"{st.get('events_per_iteration', float('nan')):.0f} kernels an iteration; "
+              f"lines {trace.get('device_threads')}")
+    for line, v in trace.get("lines", {}).items():
+        bench.log(f"    [{line}] busy {v['busy_ms_per_iteration']:.3f} ms, summed "
+                  f"{v['summed_ms_per_iteration']:.3f} ms, {v['events_per_iteration']:.0f} events")
+        for sc, w in v["by_scope"].items():
+            bench.log(f"      {sc:24s} {w['ms_per_iteration']:7.3f} ms {w['share']:6.1%} "
+                      f"{w['events_per_iteration']:7.1f} events")
+    return {"method": method, "xla_options": xla, "num_envs": cfg.num_envs,
+            "batch_size": cfg.batch_size, "grad_updates_per_iteration":
+            cfg.grad_updates_per_iteration, "iterations": args.iterations,
+            "init_seconds": t1 - t0, "compile_seconds": t2 - t1,
+            "chunk_seconds": times, "median_ms_per_iteration": 1e3 * med / args.iterations,
+            "env_steps_per_second": cfg.steps_per_iteration * args.iterations / med,
+            "traced_seconds": traced, "critic_loss_finite": finite, "trace": trace}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="JSON file the results are written to.")
+    p.add_argument("--variants", nargs="+", default=["sac", "srlar"], choices=["sac", "srlar"])
+    p.add_argument("--xla-options", type=json.loads, nargs="+", default=[{}], metavar="JSON",
+                   help="Sets of XLA options our programs are compiled with, one run each.")
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--batch", type=int, default=4096)
+    p.add_argument("--grad-updates", type=int, default=8)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--min-replay-size", type=int, default=8192)
+    p.add_argument("--max-replay-size", type=int, default=4_000_000)
+    p.add_argument("--iterations", type=int, default=20, help="Iterations of the traced chunk.")
+    p.add_argument("--repeats", type=int, default=3, help="Untraced timed chunks.")
+    p.add_argument("--keep-trace", metavar="DIR",
+                   help="Copy each perfetto trace (under 15 MiB) into this folder.")
+    args = p.parse_args(argv)
+    dev = jax.devices()[0]
+    result = {"command": " ".join([sys.executable, *sys.argv]), "device_kind": dev.device_kind,
+              "platform": dev.platform, "versions": bench.package_versions(),
+              "args": vars(args), "rows": []}
+    for xla in args.xla_options:
+        for method in args.variants:
+            try:
+                result["rows"].append(trace_variant(args, method, xla))
+            except Exception as e:  # keep the other rows
+                import traceback
+                result["rows"].append({"method": method, "xla_options": xla,
+                                       "error": f"{type(e).__name__}: {e}",
+                                       "traceback": traceback.format_exc()})
+                bench.log(result["rows"][-1]["traceback"])
+            bench.release_memory()
+            tmp = args.out + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump(result, f, indent=1, default=str)
+            os.replace(tmp, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
