@@ -409,12 +409,18 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     init, chunk = train_lib.compiled_seed_functions(trainer)
+    split = args.split_evaluation
+    if split:
+        chunk, evaluate = train_lib.compiled_chunk_parts(trainer)
     keys = train_lib.seed_keys(cfg)
     t1 = time.perf_counter()
     # Started as the CLI starts a run: the chunk program compiles in a thread beside init's
-    # compile and the prefill, so the first step waits for the longer of the two.
-    compiling = cli._BackgroundCompile((chunk, (jax.eval_shape(init, keys),)),
-                                       compiler_options=xla_options or None)
+    # compile and the prefill, so the first step waits for the longer of the two; with
+    # --split-evaluation the evaluation's program compiles after it, beside the first chunk.
+    abstract = jax.eval_shape(init, keys)
+    compiling = cli._BackgroundCompile(
+        (chunk, (abstract,)), *([(evaluate, (abstract.sac, keys))] if split else []),
+        compiler_options=xla_options or None)
     init = init.lower(keys).compile(xla_options or None)
     rs = jax.block_until_ready(init(keys))  # compile + prefill
     t2 = time.perf_counter()
@@ -423,10 +429,16 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     program_bytes = program_memory_bytes(chunk)
     log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init + prefill {t2 - t1:.1f}s, "
         f"compile {t_compile:.1f}s (beside init); first training step at {t3 - t0:.1f}s")
-    chunks = []
+    chunks, evaluate_compiled, t_eval_compile = [], None, None
     for c in range(cfg.num_chunks):
         tc = time.perf_counter()
-        rs, m = chunk(rs)
+        if split:
+            rs, m, k_eval = chunk(rs)
+            if evaluate_compiled is None:
+                evaluate_compiled, t_eval_compile = compiling.result(1)
+            m.update(evaluate_compiled(rs.sac, k_eval))
+        else:
+            rs, m = chunk(rs)
         m = jax.device_get(m)
         dt = time.perf_counter() - tc
         rec = {"chunk": c + 1, "seconds": dt, "wall_seconds": time.perf_counter() - t0,
@@ -449,6 +461,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
             "encoder_update_every": encoder_update_every, "xla_options": xla_options or {},
             "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
+            "split_evaluation": split, "evaluate_compile_seconds": t_eval_compile,
             "compile_beside_init": True, "time_to_first_step": t3 - t0,
             "program_memory_bytes": program_bytes, "total_seconds": total,
             "steady_env_steps_per_second": steady,
@@ -520,6 +533,8 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
                 else f"srlar_jax {r['method']} retraining")
         if r.get("encoder_update_every", 1) != 1:
             what += f" (encoder every {r['encoder_update_every']} updates)"
+        if r.get("split_evaluation"):
+            what += " (evaluation split off)"
         if r.get("xla_options"):
             what += " (XLA " + ", ".join(f"{k}={v}" for k, v in r["xla_options"].items()) + ")"
         if "error" in r:
@@ -614,6 +629,10 @@ def parse_args(argv=None):
                    help="XLA options of our programs alone, as JSON objects: each of our runs "
                         "is timed once with each (Brax's trainer keeps the defaults), e.g. "
                         "'{}' '{\"xla_gpu_enable_command_buffer\": \"FUSION,CUBLAS,WHILE\"}'.")
+    g.add_argument("--split-evaluation", action="store_true",
+                   help="Start our runs as the CLI's --split-evaluation does: the training "
+                        "chunk and its evaluation as two programs, the evaluation's compiled "
+                        "beside the first chunk.")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     args = p.parse_args(argv)
