@@ -397,10 +397,11 @@ def our_config(args, num_seeds: int, method: str = "sac", encoder_update_every: 
 
 
 def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1,
-                  xla_options: dict | None = None) -> dict:
+                  xla_options: dict | None = None, split: bool = False) -> dict:
     """Our trainer at the benchmark's settings, started as the CLI starts a run; its programs
     compiled with `xla_options` (XLA options of ours alone: Brax's trainer keeps the
-    defaults), None for the defaults."""
+    defaults), None for the defaults; `split`: the evaluation a program of its own, as the
+    CLI's --split-evaluation makes it."""
     from srlar_jax import cli, train as train_lib
 
     cfg = our_config(args, num_seeds, method, encoder_update_every)
@@ -409,7 +410,6 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     init, chunk = train_lib.compiled_seed_functions(trainer)
-    split = args.split_evaluation
     if split:
         chunk, evaluate = train_lib.compiled_chunk_parts(trainer)
     keys = train_lib.seed_keys(cfg)
@@ -629,10 +629,12 @@ def parse_args(argv=None):
                    help="XLA options of our programs alone, as JSON objects: each of our runs "
                         "is timed once with each (Brax's trainer keeps the defaults), e.g. "
                         "'{}' '{\"xla_gpu_enable_command_buffer\": \"FUSION,CUBLAS,WHILE\"}'.")
-    g.add_argument("--split-evaluation", action="store_true",
-                   help="Start our runs as the CLI's --split-evaluation does: the training "
-                        "chunk and its evaluation as two programs, the evaluation's compiled "
-                        "beside the first chunk.")
+    g.add_argument("--evaluation-programs", nargs="+", default=["joined"],
+                   choices=["joined", "split"],
+                   help="How our runs compile a chunk's evaluation, each of our runs timed once "
+                        "with each: joined, in the chunk's program (the CLI's default); split, "
+                        "a program of its own compiled beside the first chunk (the CLI's "
+                        "--split-evaluation).")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     args = p.parse_args(argv)
@@ -688,22 +690,25 @@ def main(argv=None) -> int:
         save()
     runs = ([("sac", n, 1) for n in args.seeds] if not args.skip_our_sac else []) + [
         ("srlar", n, k) for n in args.srlar_seeds for k in args.srlar_encoder_update_every]
-    for x, xla in enumerate(args.our_xla_options):
-        for method, n, k in runs:
-            log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, "
-                f"{n} seed(s)" + (f", encoder stepping every {k} updates" if k != 1 else "")
-                + (f", XLA options {xla}" if xla else ""))
-            try:
-                r = bench_our_sac(args, n, method, k, xla)
-            except Exception as e:
-                r = {"num_seeds": n, "method": method, "encoder_update_every": k,
-                     "xla_options": xla, "error": f"{type(e).__name__}: {e}",
-                     "traceback": traceback.format_exc()}
-                log(f"  FAILED: {r['traceback']}")
-            ours_res.append(r)
-            release_memory()
-            result["memory"][f"after_our_{method}_{n}_seeds" + (f"_enc{k}" if k != 1 else "")
-                             + (f"_xla{x}" if xla else "")] = memory_snapshot()
+    runs = [(x, xla, ev == "split", *run) for x, xla in enumerate(args.our_xla_options)
+            for ev in args.evaluation_programs for run in runs]
+    for x, xla, split, method, n, k in runs:
+        log(f"== our {'SAC trainer' if method == 'sac' else 'SRL-AR retraining'}, "
+            f"{n} seed(s)" + (f", encoder stepping every {k} updates" if k != 1 else "")
+            + (", evaluation split off" if split else "")
+            + (f", XLA options {xla}" if xla else ""))
+        try:
+            r = bench_our_sac(args, n, method, k, xla, split)
+        except Exception as e:
+            r = {"num_seeds": n, "method": method, "encoder_update_every": k,
+                 "xla_options": xla, "split_evaluation": split,
+                 "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+            log(f"  FAILED: {r['traceback']}")
+        ours_res.append(r)
+        release_memory()
+        result["memory"][f"after_our_{method}_{n}_seeds" + (f"_enc{k}" if k != 1 else "")
+                         + ("_split" if split else "") + (f"_xla{x}" if xla else "")] = \
+            memory_snapshot()
         result["our_sac"] = ours_res
         save()
 
