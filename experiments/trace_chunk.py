@@ -75,12 +75,18 @@ def _union_length(intervals) -> float:
     return total
 
 
+def perfetto_file(trace_dir: str) -> str | None:
+    """The perfetto trace `jax.profiler.trace(trace_dir, create_perfetto_trace=True)` wrote."""
+    found = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    return found[0] if found else None
+
+
 def read_trace(trace_dir: str, iterations: int, wall_seconds: float) -> dict:
     """The device's kernels of the one traced call (perfetto JSON), summed."""
-    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
-    if not path:
+    path = perfetto_file(trace_dir)
+    if path is None:
         return {"error": f"no perfetto_trace.json.gz under {trace_dir}"}
-    with gzip.open(path[0]) as f:
+    with gzip.open(path) as f:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
     names, threads = {}, {}
@@ -179,10 +185,10 @@ def trace_variant(args, method: str, xla: dict) -> dict:
             rs, m, _ = jax.block_until_ready(chunk(rs))
             traced = time.perf_counter() - t
         trace = read_trace(d, args.iterations, traced)
-        found = glob.glob(os.path.join(d, "**", "perfetto_trace.json.gz"), recursive=True)
-        if args.keep_trace and found and os.path.getsize(found[0]) < 15 * 2**20:
+        found = perfetto_file(d)
+        if args.keep_trace and found and os.path.getsize(found) < 15 * 2**20:
             name = f"trace-{method}" + ("" if not xla else f"-{len(os.listdir(args.keep_trace))}")
-            shutil.copy(found[0], os.path.join(args.keep_trace, name + ".json.gz"))
+            shutil.copy(found, os.path.join(args.keep_trace, name + ".json.gz"))
     med = statistics.median(times)
     finite = bool(np.all(np.isfinite(np.asarray(m["sac/critic_loss"]))))
     st = trace.get("lines", {}).get("streams", {})
