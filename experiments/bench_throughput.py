@@ -429,16 +429,10 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     program_bytes = program_memory_bytes(chunk)
     log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init + prefill {t2 - t1:.1f}s, "
         f"compile {t_compile:.1f}s (beside init); first training step at {t3 - t0:.1f}s")
-    chunks, evaluate_compiled, t_eval_compile = [], None, None
+    step, chunks = cli._ChunkStep(chunk, compiling, split), []
     for c in range(cfg.num_chunks):
         tc = time.perf_counter()
-        if split:
-            rs, m, k_eval = chunk(rs)
-            if evaluate_compiled is None:
-                evaluate_compiled, t_eval_compile = compiling.result(1)
-            m.update(evaluate_compiled(rs.sac, k_eval))
-        else:
-            rs, m = chunk(rs)
+        rs, m = step(rs)
         m = jax.device_get(m)
         dt = time.perf_counter() - tc
         rec = {"chunk": c + 1, "seconds": dt, "wall_seconds": time.perf_counter() - t0,
@@ -461,7 +455,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
             "encoder_update_every": encoder_update_every, "xla_options": xla_options or {},
             "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
-            "split_evaluation": split, "evaluate_compile_seconds": t_eval_compile,
+            "split_evaluation": split, "evaluate_compile_seconds": step.evaluate_compile_seconds,
             "compile_beside_init": True, "time_to_first_step": t3 - t0,
             "program_memory_bytes": program_bytes, "total_seconds": total,
             "steady_env_steps_per_second": steady,

@@ -147,7 +147,7 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
     }
 
 
-def trace_variant(args, method: str, xla: dict) -> dict:
+def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     from srlar_jax import cli, train as train_lib
 
     bargs = bench.parse_args([
@@ -187,8 +187,9 @@ def trace_variant(args, method: str, xla: dict) -> dict:
         trace = read_trace(d, args.iterations, traced)
         found = perfetto_file(d)
         if args.keep_trace and found and os.path.getsize(found) < 15 * 2**20:
-            name = f"trace-{method}" + ("" if not xla else f"-{len(os.listdir(args.keep_trace))}")
-            shutil.copy(found, os.path.join(args.keep_trace, name + ".json.gz"))
+            # trace-<variant>-xla<i>: i indexes --xla-options as given
+            shutil.copy(found, os.path.join(args.keep_trace,
+                                            f"trace-{method}-xla{xla_index}.json.gz"))
     med = statistics.median(times)
     finite = bool(np.all(np.isfinite(np.asarray(m["sac/critic_loss"]))))
     st = trace.get("lines", {}).get("streams", {})
@@ -234,10 +235,10 @@ def main(argv=None) -> int:
     result = {"command": " ".join([sys.executable, *sys.argv]), "device_kind": dev.device_kind,
               "platform": dev.platform, "versions": bench.package_versions(),
               "args": vars(args), "rows": []}
-    for xla in args.xla_options:
+    for i, xla in enumerate(args.xla_options):
         for method in args.variants:
             try:
-                result["rows"].append(trace_variant(args, method, xla))
+                result["rows"].append(trace_variant(args, method, xla, i))
             except Exception as e:  # keep the other rows
                 import traceback
                 result["rows"].append({"method": method, "xla_options": xla,

@@ -336,6 +336,27 @@ class _BackgroundCompile:
         return self._out[i]
 
 
+class _ChunkStep:
+    """One chunk of a run as the training loop calls it, `step(rs) -> (rs, metrics)`, with the
+    chunk's compiled program. With `split` (--split-evaluation) that program returns the
+    evaluation's key beside them, and the evaluation runs as a program of its own:
+    `compiling`'s second, compiled beside the first chunk and waited for only when the first
+    evaluation is due; `evaluate_compile_seconds` then says how long its compile took."""
+
+    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool):
+        self.chunk, self._compiling, self.split = chunk, compiling, split
+        self._evaluate, self.evaluate_compile_seconds = None, None
+
+    def __call__(self, rs):
+        if not self.split:
+            return self.chunk(rs)
+        rs, m, k_eval = self.chunk(rs)
+        if self._evaluate is None:
+            self._evaluate, self.evaluate_compile_seconds = self._compiling.result(1)
+        m.update(self._evaluate(rs.sac, k_eval))
+        return rs, m
+
+
 def enable_compile_cache(path: str) -> None:
     """Point JAX's persistent compilation cache at `path` ("none": leave it off). Programs
     that took at least a second to compile are stored; a later process with the same program,
@@ -462,6 +483,7 @@ def _main(argv=None) -> int:
         start_chunk = 0
     t_init = time.time() - t0
     chunk, t_compile = compiling.result()
+    step = _ChunkStep(chunk, compiling, args.split_evaluation)
     parallel.barrier("chunk compiled")
     t_first = time.time() - t0
     print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s (beside init); first "
@@ -474,7 +496,6 @@ def _main(argv=None) -> int:
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
-    evaluate_compiled, t_eval_compile = None, None
     t_train = time.time()
     stopped_early = False
     resumed_csv = args.resume is not None and csv_path.exists() and csv_path.stat().st_size > 0
@@ -519,13 +540,7 @@ def _main(argv=None) -> int:
                       f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
                 break
             tc = time.time()
-            if args.split_evaluation:
-                rs, m, k_eval = chunk(rs)
-                if evaluate_compiled is None:
-                    evaluate_compiled, t_eval_compile = compiling.result(1)
-                m.update(evaluate_compiled(rs.sac, k_eval))
-            else:
-                rs, m = chunk(rs)
+            rs, m = step(rs)
             m = dict(parallel.to_host(m))
             if pretrained_return:
                 # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
@@ -616,7 +631,7 @@ def _main(argv=None) -> int:
         "env": cfg.env, "phase": cfg.phase, "num_seeds": cfg.num_seeds, "num_envs": cfg.num_envs,
         "env_steps_per_seed": int(last["env_steps"][0]),
         "init_seconds": t_init, "compile_seconds": t_compile,
-        "evaluate_compile_seconds": t_eval_compile,
+        "evaluate_compile_seconds": step.evaluate_compile_seconds,
         "first_training_step_seconds": t_first, "compile_cache": args.compile_cache,
         "train_seconds": time.time() - t_train, "total_seconds": time.time() - t0,
         "steady_env_steps_per_second": cfg.env_steps_per_chunk * cfg.num_seeds / float(np.mean(steady)),
