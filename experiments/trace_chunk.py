@@ -18,7 +18,15 @@ up, times --repeats runs, then runs it once more under `jax.profiler.trace` and 
 - kernels per iteration, and each kernel's mean length;
 - the kernels' time by stage: the named scopes of `train.py` (collect, with the physics
   `pipeline_step` apart, store, sample, and in the updates sac_update) and `retrain.py`
-  (encoder_update, encoder_forward, aux_reward), read from each kernel's XLA op name;
+  (encoder_update, encoder_forward, aux_reward), read from each kernel's XLA op name. On a GPU
+  only kernels launched one by one carry that name (the event's `name` argument). XLA's
+  defaults put most kernels into command buffers (CUDA graphs), whose events name only the
+  graph (`hlo_op` command_buffer_N): their time counts as "other", and the share of kernel time
+  in graphs is reported beside the scopes. For a full split by stage, trace once more with
+  command buffers off: `--xla-options '{}' '{"xla_gpu_enable_command_buffer": ""}'` (the
+  kernels are the same; the launches between them are not). With WHILE or CONDITIONAL
+  command buffers the profiler misses kernels inside the graphs (H200, 2026-12-20: 1338
+  events an iteration against 2175 at the defaults), so there only the wall time compares;
 - the 25 kernels that take the most time.
 
 On a CPU the trace holds no device stream, so only the wall times mean something there.
@@ -56,6 +64,13 @@ def _event_text(ev: dict) -> str:
     parts = [ev.get("name", "")]
     parts += [v for v in (ev.get("args") or {}).values() if isinstance(v, str)]
     return " ".join(parts)
+
+
+def in_command_buffer(ev: dict) -> bool:
+    """Whether a GPU kernel ran inside a command buffer (a CUDA graph): such events name the
+    graph, not the op, so their scope cannot be read."""
+    args = ev.get("args") or {}
+    return "cuda_graph_id" in args or str(args.get("hlo_op", "")).startswith("command_buffer")
 
 
 def scope_of(text: str) -> str:
@@ -129,6 +144,7 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
         row[1] += 1
         row[2] = s
     event_us = sum(by_scope.values())
+    graph_us = sum(e["dur"] for e in evs if in_command_buffer(e))
     return {
         "wall_ms_per_iteration": 1e3 * wall_seconds / iterations,
         "span_ms_per_iteration": span_us / 1e3 / iterations,
@@ -137,6 +153,8 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
         "events_per_iteration": len(evs) / iterations,
         "summed_ms_per_iteration": event_us / 1e3 / iterations,
         "mean_event_us": event_us / len(evs),
+        # Kernel time whose scope reads as "other" because it ran inside a CUDA graph.
+        "command_buffer_share": graph_us / event_us if event_us else 0.0,
         "by_scope": {s: {"ms_per_iteration": us / 1e3 / iterations,
                          "share": us / event_us,
                          "events_per_iteration": count_scope[s] / iterations}
@@ -201,7 +219,11 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
               f"lines {trace.get('device_threads')}")
     for line, v in trace.get("lines", {}).items():
         bench.log(f"    [{line}] busy {v['busy_ms_per_iteration']:.3f} ms, summed "
-                  f"{v['summed_ms_per_iteration']:.3f} ms, {v['events_per_iteration']:.0f} events")
+                  f"{v['summed_ms_per_iteration']:.3f} ms, {v['events_per_iteration']:.0f} events"
+                  f"; {v['command_buffer_share']:.0%} of the kernel time inside command buffers"
+                  + (" (no op names: read as 'other'; trace with --xla-options "
+                     "'{\"xla_gpu_enable_command_buffer\": \"\"}' for their scopes)"
+                     if v["command_buffer_share"] > 0.05 else ""))
         for sc, w in v["by_scope"].items():
             bench.log(f"      {sc:24s} {w['ms_per_iteration']:7.3f} ms {w['share']:6.1%} "
                       f"{w['events_per_iteration']:7.1f} events")

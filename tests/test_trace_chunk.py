@@ -71,3 +71,34 @@ def test_scope_of_prefers_the_inner_stages():
     assert trace_chunk.scope_of("while/body/updates/sac_update/dot") == "sac_update"
     assert trace_chunk.scope_of("while/body/updates/add") == "updates"
     assert trace_chunk.scope_of("while/cond/lt") == "other"
+
+
+def _gpu(ts, dur, name, op_path=None, hlo_op="fusion.1", graph=False):
+    """A kernel event in the form an H200 trace of jax 0.11.2 writes (2026-12-20): one launched
+    alone names its op path in args["name"]; one inside a command buffer names only the graph."""
+    args = {"hlo_module": "jit_train_chunk", "tf_op": "XlaModule:",
+            "hlo_op": "command_buffer_1" if graph else hlo_op}
+    if graph:
+        args.update(cuda_graph_id="44", cuda_graph_node_id="188978561024")
+    if op_path is not None:
+        args["name"] = op_path
+    return {"ph": "X", "pid": 2, "tid": 7, "ts": ts, "dur": dur, "name": name, "args": args}
+
+
+def test_gpu_kernels_scoped_by_their_op_path_and_graphs_counted_apart(tmp_path):
+    events = [
+        _gpu(0, 4, "void potrf_cta_lower_batch<float, float, 16>(int, int, int)",
+             "jit(train_chunk)/vmap()/while/body/eval_jaxpr/collect/while/body/eval_jaxpr/"
+             "vmap(jit(pipeline_step))/while/body/step/forward/jit(_cholesky)/cholesky",
+             hlo_op="cholesky.66"),
+        _gpu(4, 6, "loop_select_fusion_4",
+             "jit(train_chunk)/vmap()/while/body/updates/while/body/sac_update/select_n",
+             hlo_op="loop_select_fusion.4"),
+        _gpu(10, 30, "loop_add_and_fusion_1", graph=True),   # in a graph: no op path
+        _gpu(40, 10, "gemm_fusion_dot_70", graph=True),
+    ]
+    _write(tmp_path, events)
+    st = trace_chunk.read_trace(str(tmp_path), 1, 100e-6)["lines"]["streams"]
+    scopes = {k: v["ms_per_iteration"] * 1e3 for k, v in st["by_scope"].items()}
+    assert scopes == pytest.approx({"collect/pipeline_step": 4, "sac_update": 6, "other": 40})
+    assert st["command_buffer_share"] == pytest.approx(40 / 50)
