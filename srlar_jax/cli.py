@@ -79,10 +79,12 @@ class Args:
     Defaults to $JAX_COMPILATION_CACHE_DIR where that is set."""
     split_evaluation: bool = False
     """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
-    after the training program, beside the first chunk: the first training step comes sooner.
-    Off by default: on a 2-core CPU it brought the first step 5-12 s earlier but the end of
-    the last chunk 8-13 s later (the two programs take longer to compile than the one);
-    not yet measured on a GPU (experiments/results/2026-12-13-profile/README.md)."""
+    after the training program, beside the first chunk. Off by default: on a 2-core CPU it
+    brought the first step 5-12 s earlier but the end of the last chunk 8-13 s later (the two
+    programs take longer to compile than the one); on an H200 the first step came no sooner
+    (SRL-AR retraining on the Ant: 54.0 s against 53.1 s), because the training program alone
+    compiled about as slowly beside init as the whole chunk
+    (experiments/results/2026-12-20-h200-trace/README.md)."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
