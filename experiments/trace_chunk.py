@@ -24,9 +24,10 @@ up, times --repeats runs, then runs it once more under `jax.profiler.trace` and 
   graph (`hlo_op` command_buffer_N): their time counts as "other", and the share of kernel time
   in graphs is reported beside the scopes. For a full split by stage, trace once more with
   command buffers off: `--xla-options '{}' '{"xla_gpu_enable_command_buffer": ""}'` (the
-  kernels are the same; the launches between them are not). With WHILE or CONDITIONAL
-  command buffers the profiler misses kernels inside the graphs (H200, 2026-12-20: 1338
-  events an iteration against 2175 at the defaults), so there only the wall time compares;
+  same program, its kernels launched one by one: its wall time is not the defaults'). With
+  WHILE or CONDITIONAL command buffers the profiler misses kernels inside the graphs (H200,
+  2026-12-20: 1338 events an iteration against 2175 at the defaults), so there only the wall
+  time compares;
 - the 25 kernels that take the most time.
 
 On a CPU the trace holds no device stream, so only the wall times mean something there.
