@@ -429,17 +429,18 @@ _FULL = {
                      grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
 }
 
-# The Hopper's training phase at one gradient update per 4 env steps (128 envs, 32 updates of
-# batch 256 per iteration). Its _FULL row (one update per 256 env steps) gave weak pi_pres:
-# 766 after 7.55M env steps on an H100, and at 1024 envs 939 after 6.05M, falling after 262
-# steps on average; this row gave 2555 +- 923 over 5 seeds after 1M env steps on an H200, in
-# 5 min 52 s for the 5 seeds (experiments/results/2026-12-19-h200-bench/). Retraining keeps
-# the _FULL row.
-_TRAIN_FULL = {
-    "hopper": dict(num_envs=128, total_env_steps=1_000_000, batch_size=256,
-                   grad_updates_per_iteration=32, buffer_size=1_000_000, min_replay_size=10_000,
-                   num_evals=10),
-}
+# The planar walkers' training phase at one gradient update per 4 env steps (128 envs, 32
+# updates of batch 256 per iteration). Their _FULL rows (one update per 256 env steps) gave
+# weak pi_pres: the Hopper 766 after 7.55M env steps on an H100, and at 1024 envs 939 after
+# 6.05M, falling after 262 steps on average; the Walker2d 502 after 6.05M on an H100, falling
+# after 184 steps. This row gave the Hopper 2555 +- 923 over 5 seeds after 1M env steps on an
+# H200, in 5 min 52 s for the 5 seeds (experiments/results/2026-12-19-h200-bench/), and the
+# Walker2d 3278 +- 760 over 5 seeds after 0.70M env steps, stopped by its time limit
+# (experiments/results/2026-12-20-h200-session39/). Retraining keeps the _FULL rows.
+_PLANAR_TRAIN_FULL = dict(num_envs=128, total_env_steps=1_000_000, batch_size=256,
+                          grad_updates_per_iteration=32, buffer_size=1_000_000,
+                          min_replay_size=10_000, num_evals=10)
+_TRAIN_FULL = {"hopper": _PLANAR_TRAIN_FULL, "walker2d": _PLANAR_TRAIN_FULL}
 
 # A demonstration that ends in minutes on a laptop CPU: few envs, tiny networks.
 _DEMO = dict(num_envs=16, total_env_steps=16_000, batch_size=256, grad_updates_per_iteration=2,

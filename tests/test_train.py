@@ -126,8 +126,9 @@ def test_presets_pick_size_from_devices():
     assert demo.num_envs < config_lib.preset("ant", "full").num_envs
 
 
-def test_full_hopper_training_phase_takes_one_update_per_4_env_steps():
-    """The Hopper's training-phase row (_TRAIN_FULL) applies to its training phase only."""
+def test_full_planar_training_phase_takes_one_update_per_4_env_steps():
+    """The Hopper's and Walker2d's training-phase row (_TRAIN_FULL) applies to their training
+    phase only; the Ant keeps its _FULL row."""
     def updates_per_env_step(cfg):
         return cfg.grad_updates_per_iteration / (cfg.num_envs * cfg.unroll_length)
 
@@ -138,7 +139,10 @@ def test_full_hopper_training_phase_takes_one_update_per_4_env_steps():
     assert (recover.num_envs, recover.batch_size, recover.grad_updates_per_iteration) == \
         (2048, 4096, 8)
     walker = config_lib.preset("walker2d", "full", "train")
-    assert updates_per_env_step(walker) == 8 / 2048
+    assert updates_per_env_step(walker) == 1 / 4
+    assert config_lib.preset("walker2d", "full", "recover").num_envs == 2048
+    ant = config_lib.preset("ant", "full", "train")
+    assert updates_per_env_step(ant) == 8 / 1024
 
 
 def _cli(*args, timeout=900):
