@@ -3,7 +3,7 @@ chunk, its kernels summed by the stage whose named scope launched them.
 
     python3 experiments/trace_chunk.py --out $OUT/trace.json           # one GPU, bench settings
     python experiments/trace_chunk.py --num-envs 8 --batch 64 --hidden 32 32 --iterations 3 \
-        --min-replay-size 64 --max-replay-size 4096 --out /tmp/trace.json   # CPU smoke test
+        --min-replay-size 64 --max-replay-size 4096 --variants sac --out /tmp/trace.json  # CPU
 
 For each variant (--variants: the training phase's SAC, and SRL-AR retraining from the shipped
 Ant pi_pre with the encoder on every update) and each set of XLA options (--xla-options, JSON
@@ -28,7 +28,12 @@ up, times --repeats runs, then runs it once more under `jax.profiler.trace` and 
   WHILE or CONDITIONAL command buffers the profiler misses kernels inside the graphs (H200,
   2026-12-20: 1338 events an iteration against 2175 at the defaults), so there only the wall
   time compares;
-- the 25 kernels that take the most time.
+- the 25 kernels that take the most time, each with its `hlo_op`.
+
+Kernels whose event names no op path (with command buffers off on an H200, 43% of SAC's kernel
+time, 2026-12-20) are placed through the compiled program's optimized HLO: an instruction's
+op_name metadata, or for a fusion the commonest scope of the ops inside it (`hlo_scopes`).
+--keep-trace also writes that HLO text (`hlo-<variant>-xla<i>.txt.gz`).
 
 On a CPU the trace holds no device stream, so only the wall times mean something there.
 """
@@ -43,6 +48,7 @@ import gzip
 import json
 import os
 import pathlib
+import re
 import shutil
 import statistics
 import sys
@@ -81,6 +87,62 @@ def scope_of(text: str) -> str:
     return "other"
 
 
+_HLO_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\)\s*->.*\{\s*$")
+_HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=")
+_HLO_CALLS = re.compile(r"\bcalls=%?([\w.\-]+)")
+_HLO_OP_NAME = re.compile(r'op_name="([^"]*)"')
+
+
+def hlo_scopes(hlo_text: str) -> dict[str, str]:
+    """The stage of each instruction of an optimized HLO module (`compiled.as_text()`), by
+    instruction name (a GPU kernel's `hlo_op`): the scope its own op_name metadata names, else
+    the commonest scope among the instructions of the computation it calls (a fusion's body),
+    recursively. Instructions with neither are left out. A kernel event that names no op path
+    (H200, 2026-12-20: 43% of SAC's kernel time with command buffers off) is placed by it."""
+    comps: dict[str, list[tuple[str, str, str | None]]] = {}
+    body = None
+    for line in hlo_text.splitlines():
+        m = _HLO_COMPUTATION.match(line)
+        if m:
+            body = comps.setdefault(m.group(1), [])
+            continue
+        if body is None:
+            continue
+        if line.strip() == "}":
+            body = None
+            continue
+        m = _HLO_INSTRUCTION.match(line)
+        if m:
+            op, calls = _HLO_OP_NAME.search(line), _HLO_CALLS.search(line)
+            body.append((m.group(1), op.group(1) if op else "",
+                         calls.group(1) if calls else None))
+
+    votes: dict[str, collections.Counter] = {}
+
+    def inner(comp: str) -> collections.Counter:
+        if comp not in votes:
+            votes[comp] = collections.Counter()  # a guard against cycles
+            c = collections.Counter()
+            for _, op, calls in comps.get(comp, []):
+                s = scope_of(op) if op else "other"
+                if s != "other":
+                    c[s] += 1
+                elif calls:
+                    c.update(inner(calls))
+            votes[comp] = c
+        return votes[comp]
+
+    out = {}
+    for instrs in comps.values():
+        for name, op, calls in instrs:
+            s = scope_of(op) if op else "other"
+            if s == "other" and calls and inner(calls):
+                s = inner(calls).most_common(1)[0][0]
+            if s != "other":
+                out[name] = s
+    return out
+
+
 def _union_length(intervals) -> float:
     total, end = 0.0, -float("inf")
     for a, b in sorted(intervals):
@@ -97,8 +159,10 @@ def perfetto_file(trace_dir: str) -> str | None:
     return found[0] if found else None
 
 
-def read_trace(trace_dir: str, iterations: int, wall_seconds: float) -> dict:
-    """The device's kernels of the one traced call (perfetto JSON), summed."""
+def read_trace(trace_dir: str, iterations: int, wall_seconds: float,
+               hlo: dict[str, str] | None = None) -> dict:
+    """The device's kernels of the one traced call (perfetto JSON), summed; `hlo` (from
+    `hlo_scopes`) places kernels whose event names no op path."""
     path = perfetto_file(trace_dir)
     if path is None:
         return {"error": f"no perfetto_trace.json.gz under {trace_dir}"}
@@ -125,25 +189,34 @@ def read_trace(trace_dir: str, iterations: int, wall_seconds: float) -> dict:
     for e in kernels:
         t = threads.get((e["pid"], e.get("tid")), "")
         lines["streams" if "Stream" in t or not t else t].append(e)
-    out["lines"] = {line: summarize(evs, iterations, wall_seconds)
+    out["lines"] = {line: summarize(evs, iterations, wall_seconds, hlo)
                     for line, evs in lines.items()}
     return out
 
 
-def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
-    """The events of one trace line (or the streams together), per iteration, by scope."""
+def summarize(evs: list[dict], iterations: int, wall_seconds: float,
+              hlo: dict[str, str] | None = None) -> dict:
+    """The events of one trace line (or the streams together), per iteration, by scope. An
+    event whose own text names no scope is placed by its `hlo_op` in `hlo`, if given."""
     busy_us = _union_length((e["ts"], e["ts"] + e["dur"]) for e in evs)
     span_us = max(e["ts"] + e["dur"] for e in evs) - min(e["ts"] for e in evs)
     by_scope, count_scope = collections.Counter(), collections.Counter()
-    by_name = collections.defaultdict(lambda: [0.0, 0, ""])
+    by_name = collections.defaultdict(lambda: [0.0, 0, "", ""])
+    from_hlo_us = 0.0
     for e in evs:
         s = scope_of(_event_text(e))
+        hlo_op = str((e.get("args") or {}).get("hlo_op", ""))
+        # A command buffer's hlo_op names the graph, not the kernel: never placed.
+        if s == "other" and hlo and hlo_op in hlo and not in_command_buffer(e):
+            s = hlo[hlo_op]
+            from_hlo_us += e["dur"]
         by_scope[s] += e["dur"]
         count_scope[s] += 1
         row = by_name[e["name"]]
         row[0] += e["dur"]
         row[1] += 1
         row[2] = s
+        row[3] = hlo_op
     event_us = sum(by_scope.values())
     graph_us = sum(e["dur"] for e in evs if in_command_buffer(e))
     return {
@@ -156,12 +229,14 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float) -> dict:
         "mean_event_us": event_us / len(evs),
         # Kernel time whose scope reads as "other" because it ran inside a CUDA graph.
         "command_buffer_share": graph_us / event_us if event_us else 0.0,
+        # Kernel time placed through the HLO module's metadata (`hlo_scopes`), not the event.
+        "hlo_placed_share": from_hlo_us / event_us if event_us else 0.0,
         "by_scope": {s: {"ms_per_iteration": us / 1e3 / iterations,
                          "share": us / event_us,
                          "events_per_iteration": count_scope[s] / iterations}
                      for s, us in by_scope.most_common()},
         "top": [{"name": n, "ms_per_iteration": v[0] / 1e3 / iterations,
-                 "calls_per_iteration": v[1] / iterations, "scope": v[2]}
+                 "calls_per_iteration": v[1] / iterations, "scope": v[2], "hlo_op": v[3]}
                 for n, v in sorted(by_name.items(), key=lambda kv: -kv[1][0])[:25]],
     }
 
@@ -190,6 +265,8 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     t1 = time.perf_counter()
     chunk = chunk.lower(rs).compile(xla or None)
     t2 = time.perf_counter()
+    hlo_text = chunk.as_text()
+    hlo = hlo_scopes(hlo_text)
     bench.log(f"  {method} {xla or 'defaults'}: init + prefill {t1 - t0:.1f}s, train chunk "
               f"compile {t2 - t1:.1f}s")
     rs, m, _ = jax.block_until_ready(chunk(rs))  # warm-up
@@ -203,12 +280,17 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
             t = time.perf_counter()
             rs, m, _ = jax.block_until_ready(chunk(rs))
             traced = time.perf_counter() - t
-        trace = read_trace(d, args.iterations, traced)
+        trace = read_trace(d, args.iterations, traced, hlo)
         found = perfetto_file(d)
         if args.keep_trace and found and os.path.getsize(found) < 15 * 2**20:
-            # trace-<variant>-xla<i>: i indexes --xla-options as given
+            # trace-<variant>-xla<i>: i indexes --xla-options as given; hlo-... the program's
+            # optimized HLO, whose instruction names the trace's hlo_op arguments give.
+            os.makedirs(args.keep_trace, exist_ok=True)
             shutil.copy(found, os.path.join(args.keep_trace,
                                             f"trace-{method}-xla{xla_index}.json.gz"))
+            with gzip.open(os.path.join(args.keep_trace, f"hlo-{method}-xla{xla_index}.txt.gz"),
+                           "wt") as f:
+                f.write(hlo_text)
     med = statistics.median(times)
     finite = bool(np.all(np.isfinite(np.asarray(m["sac/critic_loss"]))))
     st = trace.get("lines", {}).get("streams", {})
@@ -222,6 +304,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
         bench.log(f"    [{line}] busy {v['busy_ms_per_iteration']:.3f} ms, summed "
                   f"{v['summed_ms_per_iteration']:.3f} ms, {v['events_per_iteration']:.0f} events"
                   f"; {v['command_buffer_share']:.0%} of the kernel time inside command buffers"
+                  f", {v['hlo_placed_share']:.0%} placed through the HLO's metadata"
                   + (" (no op names: read as 'other'; trace with --xla-options "
                      "'{\"xla_gpu_enable_command_buffer\": \"\"}' for their scopes)"
                      if v["command_buffer_share"] > 0.05 else ""))
@@ -234,7 +317,8 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
             "init_seconds": t1 - t0, "compile_seconds": t2 - t1,
             "chunk_seconds": times, "median_ms_per_iteration": 1e3 * med / args.iterations,
             "env_steps_per_second": cfg.steps_per_iteration * args.iterations / med,
-            "traced_seconds": traced, "critic_loss_finite": finite, "trace": trace}
+            "traced_seconds": traced, "critic_loss_finite": finite,
+            "hlo_instructions_scoped": len(hlo), "trace": trace}
 
 
 def main(argv=None) -> int:

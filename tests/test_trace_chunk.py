@@ -102,3 +102,94 @@ def test_gpu_kernels_scoped_by_their_op_path_and_graphs_counted_apart(tmp_path):
     scopes = {k: v["ms_per_iteration"] * 1e3 for k, v in st["by_scope"].items()}
     assert scopes == pytest.approx({"collect/pipeline_step": 4, "sac_update": 6, "other": 40})
     assert st["command_buffer_share"] == pytest.approx(40 / 50)
+
+
+# The optimized HLO text of XLA (jax 0.11.2's `compiled.as_text()`), cut down: one fusion with
+# its own op_name, one without (its body's ops name the scope), one whose body names none.
+_HLO = """HloModule jit_train_chunk, is_scheduled=true
+
+%fused_computation.12 (param_0.1: f32[8,8]) -> f32[8,8] {
+  %param_0.1 = f32[8,8]{1,0} parameter(0)
+  %tanh.0 = f32[8,8]{1,0} tanh(%param_0.1), metadata={op_name="jit(train_chunk)/while/body/updates/sac_update/tanh" stack_frame_id=7}
+  %add.2 = f32[8,8]{1,0} add(%tanh.0, %param_0.1), metadata={op_name="jit(train_chunk)/while/body/updates/sac_update/add"}
+  ROOT %mul.8 = f32[8,8]{1,0} multiply(%add.2, %add.2), metadata={op_name="jit(train_chunk)/while/body/add"}
+}
+
+%fused_computation.13 (param_0.2: f32[8]) -> f32[8] {
+  %param_0.2 = f32[8]{0} parameter(0)
+  ROOT %sin.2 = f32[8]{0} sine(%param_0.2)
+}
+
+%region_1.3 (p: (s32[], f32[8,8])) -> (s32[], f32[8,8]) {
+  %p = (s32[], f32[8,8]{1,0}) parameter(0)
+  %get-tuple-element.5 = f32[8,8]{1,0} get-tuple-element(%p), index=1
+  %loop_add_and_fusion.1 = f32[8,8]{1,0} fusion(%get-tuple-element.5), kind=kLoop, calls=%fused_computation.12
+  %loop_sine_fusion = f32[8]{0} fusion(%get-tuple-element.5), kind=kLoop, calls=%fused_computation.13
+  %sort.80 = f32[8]{0} sort(%loop_sine_fusion), dimensions={0}, metadata={op_name="jit(train_chunk)/while/body/updates/encoder_update/sort"}
+  ROOT %tuple.4 = (s32[], f32[8,8]{1,0}) tuple(%get-tuple-element.5, %loop_add_and_fusion.1)
+}
+
+ENTRY %main.5 (x.1: f32[8,8]) -> f32[8,8] {
+  %x.1 = f32[8,8]{1,0} parameter(0)
+  ROOT %while.0 = (s32[], f32[8,8]{1,0}) while(%x.1), condition=%region_2.4, body=%region_1.3, metadata={op_name="jit(train_chunk)/while"}
+}
+"""
+
+
+def test_hlo_scopes_reads_op_names_and_fusion_bodies():
+    scopes = trace_chunk.hlo_scopes(_HLO)
+    # The fusion names no op: two of its body's three ops are sac_update's (the root's "other").
+    assert scopes["loop_add_and_fusion.1"] == "sac_update"
+    assert scopes["sort.80"] == "encoder_update"
+    assert scopes["tanh.0"] == "sac_update"
+    # Nothing in or under them names a scope: left out, so their kernels stay "other".
+    assert "loop_sine_fusion" not in scopes and "while.0" not in scopes
+
+
+def test_unnamed_kernels_placed_by_their_hlo_op(tmp_path):
+    events = [
+        _gpu(0, 8, "loop_add_and_fusion_1", hlo_op="loop_add_and_fusion.1"),  # no op path
+        _gpu(8, 2, "sort_80_1", hlo_op="sort.80"),
+        _gpu(10, 3, "loop_sine_fusion", hlo_op="loop_sine_fusion"),  # not in the HLO's scopes
+        _gpu(13, 4, "gemm_fusion_dot_70",
+             "jit(train_chunk)/while/body/collect/jit(pipeline_step)/dot", hlo_op="sort.80"),
+        _gpu(17, 5, "loop_fusion_9", graph=True),  # a graph's hlo_op is never looked up
+    ]
+    _write(tmp_path, events)
+    hlo = trace_chunk.hlo_scopes(_HLO)
+    hlo["command_buffer_1"] = "sac_update"
+    st = trace_chunk.read_trace(str(tmp_path), 1, 100e-6, hlo)["lines"]["streams"]
+    scopes = {k: v["ms_per_iteration"] * 1e3 for k, v in st["by_scope"].items()}
+    # The event's own op path wins over its hlo_op (gemm_fusion_dot_70: pipeline_step).
+    assert scopes == pytest.approx({"sac_update": 8, "encoder_update": 2, "other": 8,
+                                    "collect/pipeline_step": 4})
+    assert st["hlo_placed_share"] == pytest.approx(10 / 22)
+    assert {t["name"]: t["hlo_op"] for t in st["top"]}["sort_80_1"] == "sort.80"
+    without = trace_chunk.read_trace(str(tmp_path), 1, 100e-6)["lines"]["streams"]
+    assert without["by_scope"]["other"]["ms_per_iteration"] * 1e3 == pytest.approx(18)
+
+
+def test_hlo_scopes_on_a_program_xla_compiled_here():
+    """The parser against the text this jax's XLA writes: every fusion of a program in two
+    named scopes is placed in its scope, with and without the fusions' own metadata."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    def f(x, w):
+        with jax.named_scope("sac_update"):
+            y = jnp.tanh(x @ w) * jnp.exp(x.sum())
+
+        def body(c, _):
+            with jax.named_scope("collect"):
+                return jnp.sin(c) * 2 + c, None
+        return jax.lax.scan(body, y, None, length=3)[0]
+
+    text = jax.jit(f).lower(jnp.ones((8, 8)), jnp.ones((8, 8))).compile().as_text()
+    fusions = re.findall(r"%([\w.\-]+) = \S+ fusion\(", text)
+    assert fusions
+    for t in (text, re.sub(r"(fusion\(.*), metadata=\{[^}]*\}", r"\1", text)):
+        scopes = trace_chunk.hlo_scopes(t)
+        placed = {scopes.get(n) for n in fusions} - {None}
+        assert placed == {"sac_update", "collect"}, (placed, fusions)
