@@ -7,7 +7,8 @@
   kept on the device; B+ is the top `num_positive_bins` bins, B- the rest.
 - `pair_labels`: y = 1[bin(s1, a1) != bin(s2, a2)] (Algorithm 1).
 - `make_contrastive_loss`: the hierarchical contrastive loss of Eq. 1
-  (`make_permuted_contrastive_loss`: the same on pairs within one set, encoded once).
+  (`make_permuted_contrastive_loss`: the same on pairs within one set, encoded once;
+  `pairing`: the pairs the retraining step takes, without a shuffle).
 
 These are pure functions, used by the retraining step and importable on their own.
 """
@@ -130,6 +131,19 @@ def make_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float
                           lambda1, lambda2, dis)
 
     return loss
+
+
+def pairing(n: int) -> jax.Array:
+    """The pairs (i, pairing(n)[i]) Eq. 1 is taken on for n = 2b rows whose two halves (the
+    replay batch, then b anchor-set rows) are each drawn i.i.d.: row i with row i + b//2
+    (mod n). The i.i.d. draw already makes every pair of distinct rows a pair of independent
+    draws, so no shuffle is needed; this fixed rotation gives the mix a uniform permutation
+    gives on average (a quarter of the pairs replay-replay, half across, a quarter anchor-
+    anchor, for even b), pairs no row with itself, and uses every row once on each side.
+    A shuffle (`jax.random.permutation` of 8192 rows) was two sorts an update, 6% of SRL-AR's
+    kernel time on an H200 (experiments/results/2026-12-20-h200-session39/)."""
+    b = n // 2
+    return (jnp.arange(n) + max(1, b // 2)) % n
 
 
 def make_permuted_contrastive_loss(encoder, discriminator, lambda1: float, lambda2: float,

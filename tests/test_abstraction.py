@@ -161,3 +161,38 @@ def test_encoder_separates_two_groups_with_different_returns():
     w = np.asarray(disc.apply(params["discriminator"], phi, phi[perm]))
     y = np.asarray(bins) != np.asarray(bins)[perm]
     assert np.mean((w > 0.5) == y) > 0.9
+
+
+@pytest.mark.parametrize("n", [2, 6, 8, 16, 8192])
+def test_pairing_uses_every_row_once_a_side_and_never_with_itself(n):
+    perm = np.asarray(abstraction.pairing(n))
+    np.testing.assert_array_equal(np.sort(perm), np.arange(n))
+    assert np.all(perm != np.arange(n))
+    b = n // 2
+    if b % 2 == 0:
+        first = np.arange(n) < b  # the replay half
+        same_replay = np.sum(first & first[perm])
+        same_anchor = np.sum(~first & ~first[perm])
+        assert (same_replay, same_anchor, n - same_replay - same_anchor) == (b // 2, b // 2, b)
+
+
+def test_pairing_of_iid_halves_gives_a_shuffles_pairs():
+    # A statistic of the pairs, mean (x_i - x_j)^2, with the replay half ~ N(0, 1) and the anchor
+    # half ~ N(3, 1), i.i.d. rows: over pairs of distinct rows of a uniform shuffle it is
+    # 1/2 * 2 (same half) + 1/2 * (2 + 9) (across) = 6.5, in closed form. The fixed pairing on
+    # fresh draws must give that, as the shuffle's own pairs (self-pairs left out) do.
+    rng = np.random.default_rng(0)
+    b, draws = 64, 4000
+    perm = np.asarray(abstraction.pairing(2 * b))
+    rows = np.concatenate([rng.normal(0.0, 1.0, (draws, b)), rng.normal(3.0, 1.0, (draws, b))], 1)
+    fixed = np.mean((rows - rows[:, perm]) ** 2, axis=1)
+    shuffled = []
+    for x in rows[:1000]:
+        p = rng.permutation(2 * b)
+        keep = p != np.arange(2 * b)
+        shuffled.append(np.mean(((x - x[p]) ** 2)[keep]))
+    se = fixed.std() / np.sqrt(draws)
+    assert abs(fixed.mean() - 6.5) < 4 * se
+    assert abs(np.mean(shuffled) - 6.5) < 4 * np.std(shuffled) / np.sqrt(1000)
+    # The halves matter: pairing row i with row i + b (always across) would give 11.
+    assert abs(np.mean((rows - np.roll(rows, b, axis=1)) ** 2) - 11.0) < 0.1
