@@ -140,8 +140,9 @@ def pairing(n: int) -> jax.Array:
     draws, so no shuffle is needed; this fixed rotation gives the mix a uniform permutation
     gives on average (a quarter of the pairs replay-replay, half across, a quarter anchor-
     anchor, for even b), pairs no row with itself, and uses every row once on each side.
-    A shuffle (`jax.random.permutation` of 8192 rows) was two sorts an update, 6% of SRL-AR's
-    kernel time on an H200 (experiments/results/2026-12-20-h200-session39/)."""
+    It replaces a shuffle (`jax.random.permutation` of 8192 rows: two sort rounds), which an
+    H200 trace suggests took two sort kernels an update, 6% of SRL-AR's kernel time
+    (experiments/results/2026-12-20-h200-session39/; the kernels' source not checked)."""
     b = n // 2
     return (jnp.arange(n) + max(1, b // 2)) % n
 
