@@ -14,10 +14,12 @@ from srlar_jax import cli, config as config_lib, train
 VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
             "kl_only": ("recover", "kl_only"), "srlar": ("recover", "srlar"),
             "aux_only": ("recover", "aux_only"), "sero": ("recover", "sero"),
-            "srlar_enc_once": ("recover", "srlar")}
+            "srlar_enc_once": ("recover", "srlar"), "srlar_shuffle": ("recover", "srlar")}
 # Retraining fields a variant changes beyond its method, from its config: srlar_enc_once steps
-# the encoder once an iteration (retrain.encoder_update_every = grad_updates_per_iteration).
-RETRAIN_CHANGES = {"srlar_enc_once": lambda c: {"encoder_update_every": c.grad_updates_per_iteration}}
+# the encoder once an iteration (retrain.encoder_update_every = grad_updates_per_iteration);
+# srlar_shuffle pairs Eq. 1's rows by a shuffle (retrain.pairs), as srlar did until session 39.
+RETRAIN_CHANGES = {"srlar_enc_once": lambda c: {"encoder_update_every": c.grad_updates_per_iteration},
+                   "srlar_shuffle": lambda c: {"pairs": "shuffle"}}
 
 
 def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Config:

@@ -167,6 +167,13 @@ class RetrainConfig:
     """Eq. 1: weight of the push term between B+ and B-."""
     distance: Literal["euclidean", "cosine"] = "euclidean"
     """dis of Eq. 1 and 2."""
+    pairs: Literal["rotation", "shuffle"] = "rotation"
+    """The pairs Eq. 1 is taken on, among the replay batch and as many anchor-set rows (each
+    half an i.i.d. draw): "rotation" (default) pairs row i with row i + b//2
+    (`abstraction.pairing`), the same pairs in distribution as a shuffle, without its sorts;
+    "shuffle" draws a uniform permutation every encoder step (up to session 39's code; a
+    trace suggests its two sort kernels took 6% of SRL-AR's kernel time on an H200, not
+    checked). Kept for comparison (experiments/profile_step.py --variants srlar srlar_shuffle)."""
     encoder_learning_rate: float = 3e-4
     """Adam learning rate of the encoder phi and the discriminator w."""
     encoder_update_every: int = 1
@@ -406,7 +413,7 @@ def validate(c: Config) -> None:
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")
     _require_choices(r, ("kl_where", "label_critic", "label_ood_value", "return_range",
-                         "aux_reward_where", "distance"), "retrain.")
+                         "aux_reward_where", "distance", "pairs"), "retrain.")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")
 

@@ -209,9 +209,10 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                     e_act = jnp.concatenate([batch.action, aset.action[rows]])
                     e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
                     e_pos = abstraction.is_positive(e_bins, K, P)
-                    # Row i with row i + b//2 (see abstraction.pairing); k_pair is drawn but
-                    # no longer used, so the other keys stay as they were.
-                    perm = abstraction.pairing(2 * b)
+                    # retrain.pairs: row i with row i + b//2 (abstraction.pairing), or a
+                    # shuffle; k_pair is drawn either way, so the other keys stay the same.
+                    perm = (abstraction.pairing(2 * b) if r.pairs == "rotation"
+                            else jax.random.permutation(k_pair, 2 * b))
                     (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(
                         contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos)
                     phi = e_phi[:b]

@@ -131,7 +131,8 @@ def test_recover_phase_needs_pi_pre():
                                          ("label_ood_value", "none"),
                                          ("return_range", "quantile"),
                                          ("encoder_update_every", 0),
-                                         ("encoder_update_every", 3)])
+                                         ("encoder_update_every", 3),
+                                         ("pairs", "random")])
 def test_invalid_retrain_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'retrain.{field}'"):
         dataclasses.replace(_tiny("srlar"), retrain=dataclasses.replace(
@@ -332,13 +333,13 @@ def test_reset_temperature_starts_at_init_alpha(reset):
     jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
 
 
-def _srlar_step_inputs(seed):
-    """A tiny srlar retrainer on a random anchor set (returns 0..100), fresh SAC networks as
-    pi_pre, and a random batch whose odd rows are OOD: (retrainer, sac state, retrain state,
-    batch, ood)."""
+def _srlar_step_inputs(seed, **retrain_fields):
+    """A tiny srlar retrainer (with `retrain_fields` changed) on a random anchor set (returns
+    0..100), fresh SAC networks as pi_pre, and a random batch whose odd rows are OOD:
+    (retrainer, sac state, retrain state, batch, ood)."""
     from srlar_jax import retrain
 
-    cfg, env, sac = _srlar_parts()
+    cfg, env, sac = _srlar_parts(**retrain_fields)
     m_rows = 64
     k = jax.random.split(jax.random.PRNGKey(seed), 8)
     saved = retrain.AnchorSet(jax.random.normal(k[0], (m_rows, env.observation_size)),
@@ -419,3 +420,48 @@ def test_encoder_update_every_steps_the_encoder_on_the_first_of_each_group():
         per_step = [m[name] for m in ms if name in m]
         assert len(per_step) == (2 if name.startswith("encoder/") else 4), name
         np.testing.assert_allclose(v, np.mean(per_step), rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_pairs_change_only_the_encoders_step():
+    # retrain.pairs "rotation" (abstraction.pairing) against "shuffle" (jax.random.permutation
+    # of the same key's k_pair): the same batch embedding, so the same r_aux and SAC update;
+    # Eq. 1, and with it the encoder's step, differ. The shuffle's loss is Eq. 1 on the pairs
+    # (i, perm[i]), checked by rebuilding the step's rows here.
+    from srlar_jax import abstraction, networks
+
+    key = jax.random.PRNGKey(6)
+    got = {}
+    for pairs in ("rotation", "shuffle"):
+        retrainer, state, rstate, batch, _ = _srlar_step_inputs(5, pairs=pairs)
+        got[pairs] = retrainer.update(state, rstate, batch, key)
+    (s_rot, r_rot, m_rot), (s_shuf, r_shuf, m_shuf) = got["rotation"], got["shuffle"]
+    for name in m_rot:
+        if not name.startswith("encoder/"):
+            np.testing.assert_allclose(m_rot[name], m_shuf[name], rtol=1e-6, err_msg=name)
+    jax.tree.map(np.testing.assert_array_equal, s_rot.policy_params, s_shuf.policy_params)
+    assert float(m_rot["encoder/loss"]) != float(m_shuf["encoder/loss"])
+    assert any(not np.array_equal(a, c) for a, c in zip(
+        jax.tree.leaves(r_rot.encoder_params), jax.tree.leaves(r_shuf.encoder_params)))
+    # The step's Eq. 1 rebuilt: its rows (the batch, then the anchor rows k_rows draws), their
+    # bins and B+ flags, and each pairing's perm, through the two-set loss of Eq. 1.
+    cfg, env, sac = _srlar_parts()
+    r = cfg.retrain
+    _, k_pair, k_rows, _ = jax.random.split(key, 4)
+    b = batch.obs.shape[0]
+    aset = rstate.anchor_set
+    rows = jax.random.randint(k_rows, (b,), 0, aset.obs.shape[0])
+    obs = sac.normalize(state.normalizer, jnp.concatenate([batch.obs, aset.obs[rows]]))
+    act = jnp.concatenate([batch.action, aset.action[rows]])
+    rng = rstate.return_range
+    bins = abstraction.bin_index(jnp.concatenate([batch.return_to_go, aset.return_to_go[rows]]),
+                                 rng.r_min, rng.r_max, r.num_bins)
+    pos = abstraction.is_positive(bins, r.num_bins, r.num_positive_bins)
+    enc = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
+    disc = networks.Discriminator(tuple(r.discriminator_hidden))
+    loss = abstraction.make_contrastive_loss(enc, disc, r.lambda1, r.lambda2, r.distance)
+    for pairs, perm in (("rotation", abstraction.pairing(2 * b)),
+                        ("shuffle", jax.random.permutation(k_pair, 2 * b))):
+        want, _ = loss(rstate.encoder_params, obs, act, obs[perm], act[perm], bins, bins[perm],
+                       pos, pos[perm])
+        np.testing.assert_allclose(float(got[pairs][2]["encoder/loss"]), float(want),
+                                   rtol=1e-5, err_msg=pairs)
