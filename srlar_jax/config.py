@@ -171,9 +171,9 @@ class RetrainConfig:
     """The pairs Eq. 1 is taken on, among the replay batch and as many anchor-set rows (each
     half an i.i.d. draw): "rotation" (default) pairs row i with row i + b//2
     (`abstraction.pairing`), the same pairs in distribution as a shuffle, without its sorts;
-    "shuffle" draws a uniform permutation every encoder step (up to session 39's code; a
-    trace suggests its two sort kernels took 6% of SRL-AR's kernel time on an H200, not
-    checked). Kept for comparison (experiments/profile_step.py --variants srlar srlar_shuffle)."""
+    "shuffle" draws a uniform permutation every encoder step (up to session 39's code; its
+    cost: `abstraction.pairing`'s docstring). Kept for comparison
+    (experiments/profile_step.py --variants srlar srlar_shuffle)."""
     encoder_learning_rate: float = 3e-4
     """Adam learning rate of the encoder phi and the discriminator w."""
     encoder_update_every: int = 1
