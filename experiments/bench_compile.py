@@ -41,38 +41,55 @@ from srlar_jax import train
 from srlar_jax.config import SIZES
 
 
-def _compile_seconds(fn, args, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        jax.clear_caches()
-        t0 = time.perf_counter()
-        fn.lower(*args).compile()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def _compile_seconds(fn, args, options: dict) -> float:
+    jax.clear_caches()
+    t0 = time.perf_counter()
+    fn.lower(*args).compile(options or None)
+    return time.perf_counter() - t0
 
 
-def bench_variant(name: str, args) -> dict:
+def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
+    """One row per XLA option set: each program's median compile over --repeats rounds. Round r
+    compiles the option sets in an order rotated by r, so that with repeats >= the number of
+    sets each set comes first once (a process's first compiles may be slower: session 39)."""
     phase, method = VARIANTS[name]
     cfg = variant_config(name, args.env, args.size, num_seeds=args.seeds)
     trainer = variant_trainer(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     v_init = jax.jit(jax.vmap(trainer.init))
     rs = jax.eval_shape(v_init, keys)
-    out = {"variant": name, "phase": phase, "method": method, "num_envs": cfg.num_envs,
-           "num_seeds": cfg.num_seeds, "iterations_per_chunk": cfg.iterations_per_chunk,
-           "grad_updates_per_iteration": cfg.grad_updates_per_iteration}
-    out["init_s"] = _compile_seconds(v_init, (keys,), args.repeats)
-    out["chunk_s"] = _compile_seconds(jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0),
-                                      (rs,), args.repeats)
     train_chunk, evaluate = train.compiled_chunk_parts(trainer)
-    out["train_chunk_s"] = _compile_seconds(train_chunk, (rs,), args.repeats)
-    out["evaluate_s"] = _compile_seconds(evaluate, (rs.sac, keys), args.repeats)
-    out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
-    print(f"{name:10s} init {out['init_s']:6.1f}s | chunk {out['chunk_s']:6.1f}s | "
-          f"train_chunk {out['train_chunk_s']:6.1f}s ({out['train_chunk_s'] / out['chunk_s']:.2f}x) | "
-          f"evaluate {out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} of the "
-          f"chunk's)", flush=True)
-    return out
+    programs = {
+        "init_s": (v_init, (keys,)),
+        "chunk_s": (jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0), (rs,)),
+        "train_chunk_s": (train_chunk, (rs,)),
+        "evaluate_s": (evaluate, (rs.sac, keys)),
+    }
+    times = [{k: [] for k in programs} for _ in option_sets]
+    n = len(option_sets)
+    for r in range(args.repeats):
+        for j in [(r + i) % n for i in range(n)]:
+            for k, (fn, fargs) in programs.items():
+                times[j][k].append(_compile_seconds(fn, fargs, option_sets[j]))
+    rows = []
+    for opts, t in zip(option_sets, times):
+        out = {"variant": name, "phase": phase, "method": method, "xla_options": opts,
+               "num_envs": cfg.num_envs, "num_seeds": cfg.num_seeds,
+               "iterations_per_chunk": cfg.iterations_per_chunk,
+               "grad_updates_per_iteration": cfg.grad_updates_per_iteration,
+               "times_s": t}
+        out.update({k: statistics.median(v) for k, v in t.items()})
+        out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
+        print(f"{name:10s} {json.dumps(opts):40s} init {out['init_s']:6.1f}s | chunk "
+              f"{out['chunk_s']:6.1f}s | train_chunk {out['train_chunk_s']:6.1f}s "
+              f"({out['train_chunk_s'] / out['chunk_s']:.2f}x) | evaluate "
+              f"{out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} of the "
+              f"chunk's)", flush=True)
+        rows.append(out)
+    base = rows[0]
+    for out in rows[1:]:
+        out["ratio_to_first"] = {k: out[k] / base[k] for k in programs}
+    return rows
 
 
 def main():
@@ -82,14 +99,22 @@ def main():
     p.add_argument("--variants", nargs="+", default=["train_sac", "srlar"], choices=VARIANTS)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--xla-options", nargs="+", type=json.loads, default=[{}], metavar="JSON",
+                   help="XLA option sets, each a JSON object given to every program's compile "
+                        "(Lowered.compile's compiler_options; also exec_time_optimization_effort "
+                        "or optimization_level): a row per set and ratios to the first, e.g. "
+                        "'{}' '{\"xla_gpu_autotune_level\": 0}'")
     p.add_argument("--out", default=None)
     a = p.parse_args()
+    for o in a.xla_options:
+        if not isinstance(o, dict):
+            p.error(f"--xla-options takes JSON objects, got {o!r}")
     # Fresh compiles only: a persistent cache named by $JAX_COMPILATION_CACHE_DIR (the test
     # suite sets one) would turn them into cache loads.
     jax.config.update("jax_enable_compilation_cache", False)
     dev = jax.devices()[0]
     print(f"compile times on {dev.device_kind} ({dev.platform}), {a.env} {a.size}", flush=True)
-    rows = [bench_variant(v, a) for v in a.variants]
+    rows = [row for v in a.variants for row in bench_variant(v, a, a.xla_options)]
     result = {"device_kind": dev.device_kind, "platform": dev.platform, "env": a.env,
               "size": a.size, "repeats": a.repeats, "rows": rows}
     if a.out:
