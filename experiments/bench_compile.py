@@ -41,6 +41,9 @@ from srlar_jax import train
 from srlar_jax.config import SIZES
 
 
+PROGRAMS = ("init", "chunk", "train_chunk", "evaluate")
+
+
 def _compile_seconds(fn, args, options: dict) -> float:
     jax.clear_caches()
     t0 = time.perf_counter()
@@ -65,6 +68,7 @@ def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
         "train_chunk_s": (train_chunk, (rs,)),
         "evaluate_s": (evaluate, (rs.sac, keys)),
     }
+    programs = {k: v for k, v in programs.items() if k[:-2] in args.programs}
     times = [{k: [] for k in programs} for _ in option_sets]
     n = len(option_sets)
     for r in range(args.repeats):
@@ -79,12 +83,10 @@ def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
                "grad_updates_per_iteration": cfg.grad_updates_per_iteration,
                "times_s": t}
         out.update({k: statistics.median(v) for k, v in t.items()})
-        out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
-        print(f"{name:10s} {json.dumps(opts):40s} init {out['init_s']:6.1f}s | chunk "
-              f"{out['chunk_s']:6.1f}s | train_chunk {out['train_chunk_s']:6.1f}s "
-              f"({out['train_chunk_s'] / out['chunk_s']:.2f}x) | evaluate "
-              f"{out['evaluate_s']:6.1f}s ({out['evaluate_s'] / out['chunk_s']:.0%} of the "
-              f"chunk's)", flush=True)
+        if "chunk_s" in out and "evaluate_s" in out:
+            out["chunk_minus_evaluate_s"] = out["chunk_s"] - out["evaluate_s"]
+        print(f"{name:10s} {json.dumps(opts):40s} " + " | ".join(
+            f"{k[:-2]} {out[k]:6.1f}s" for k in programs), flush=True)
         rows.append(out)
     base = rows[0]
     for out in rows[1:]:
@@ -99,6 +101,8 @@ def main():
     p.add_argument("--variants", nargs="+", default=["train_sac", "srlar"], choices=VARIANTS)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--programs", nargs="+", choices=PROGRAMS, default=list(PROGRAMS),
+                   help="which programs to compile (default all)")
     p.add_argument("--xla-options", nargs="+", type=json.loads, default=[{}], metavar="JSON",
                    help="XLA option sets, each a JSON object given to every program's compile "
                         "(Lowered.compile's compiler_options; also exec_time_optimization_effort "
