@@ -44,6 +44,13 @@ from srlar_jax.config import SIZES
 PROGRAMS = ("init", "chunk", "train_chunk", "evaluate")
 
 
+def _json_object(text: str) -> dict:
+    o = json.loads(text)
+    if not isinstance(o, dict):
+        raise argparse.ArgumentTypeError(f"a JSON object is needed, got {text!r}")
+    return o
+
+
 def _compile_seconds(fn, args, options: dict) -> float:
     jax.clear_caches()
     t0 = time.perf_counter()
@@ -103,16 +110,13 @@ def main():
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--programs", nargs="+", choices=PROGRAMS, default=list(PROGRAMS),
                    help="which programs to compile (default all)")
-    p.add_argument("--xla-options", nargs="+", type=json.loads, default=[{}], metavar="JSON",
+    p.add_argument("--xla-options", nargs="+", type=_json_object, default=[{}], metavar="JSON",
                    help="XLA option sets, each a JSON object given to every program's compile "
                         "(Lowered.compile's compiler_options; also exec_time_optimization_effort "
                         "or optimization_level): a row per set and ratios to the first, e.g. "
                         "'{}' '{\"xla_gpu_autotune_level\": 0}'")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    for o in a.xla_options:
-        if not isinstance(o, dict):
-            p.error(f"--xla-options takes JSON objects, got {o!r}")
     # Fresh compiles only: a persistent cache named by $JAX_COMPILATION_CACHE_DIR (the test
     # suite sets one) would turn them into cache loads.
     jax.config.update("jax_enable_compilation_cache", False)
