@@ -36,6 +36,7 @@ import time
 
 import jax
 
+from _args import json_object
 from _variants import VARIANTS, variant_config, variant_trainer
 from srlar_jax import train
 from srlar_jax.config import SIZES
@@ -44,11 +45,10 @@ from srlar_jax.config import SIZES
 PROGRAMS = ("init", "chunk", "train_chunk", "evaluate")
 
 
-def _json_object(text: str) -> dict:
-    o = json.loads(text)
-    if not isinstance(o, dict):
-        raise argparse.ArgumentTypeError(f"a JSON object is needed, got {text!r}")
-    return o
+def compile_order(repeats: int, n: int) -> list[list[int]]:
+    """The order each round compiles the n option sets in: round r starts at set r mod n, so
+    with repeats >= n each set is compiled first in one round."""
+    return [[(r + i) % n for i in range(n)] for r in range(repeats)]
 
 
 def _compile_seconds(fn, args, options: dict) -> float:
@@ -77,9 +77,8 @@ def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
     }
     programs = {k: v for k, v in programs.items() if k[:-2] in args.programs}
     times = [{k: [] for k in programs} for _ in option_sets]
-    n = len(option_sets)
-    for r in range(args.repeats):
-        for j in [(r + i) % n for i in range(n)]:
+    for order in compile_order(args.repeats, len(option_sets)):
+        for j in order:
             for k, (fn, fargs) in programs.items():
                 times[j][k].append(_compile_seconds(fn, fargs, option_sets[j]))
     rows = []
@@ -110,7 +109,7 @@ def main():
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--programs", nargs="+", choices=PROGRAMS, default=list(PROGRAMS),
                    help="which programs to compile (default all)")
-    p.add_argument("--xla-options", nargs="+", type=_json_object, default=[{}], metavar="JSON",
+    p.add_argument("--xla-options", nargs="+", type=json_object, default=[{}], metavar="JSON",
                    help="XLA option sets, each a JSON object given to every program's compile "
                         "(Lowered.compile's compiler_options; also exec_time_optimization_effort "
                         "or optimization_level): a row per set and ratios to the first, e.g. "

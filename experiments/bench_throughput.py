@@ -59,6 +59,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _args import json_object
+
 TASKS = ("ant", "halfcheetah", "hopper", "walker2d")
 # Brax's registry names of the same tasks.
 BRAX_NAMES = {"ant": "ant", "halfcheetah": "halfcheetah", "hopper": "hopper",
@@ -618,7 +620,7 @@ def parse_args(argv=None):
                    help="retrain.encoder_update_every of the SRL-AR runs: each value is timed "
                         "at each of --srlar-seeds (1: the encoder steps on every SAC update; "
                         "--grad-updates: once an iteration).")
-    g.add_argument("--our-xla-options", type=json.loads, nargs="+", default=[{}],
+    g.add_argument("--our-xla-options", type=json_object, nargs="+", default=[{}],
                    metavar="JSON",
                    help="XLA options of our programs alone, as JSON objects: each of our runs "
                         "is timed once with each (Brax's trainer keeps the defaults), e.g. "

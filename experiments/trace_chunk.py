@@ -58,6 +58,8 @@ import time
 import jax
 import numpy as np
 
+from _args import json_object
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import bench_throughput as bench  # noqa: E402
 
@@ -325,7 +327,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="JSON file the results are written to.")
     p.add_argument("--variants", nargs="+", default=["sac", "srlar"], choices=["sac", "srlar"])
-    p.add_argument("--xla-options", type=json.loads, nargs="+", default=[{}], metavar="JSON",
+    p.add_argument("--xla-options", type=json_object, nargs="+", default=[{}], metavar="JSON",
                    help="Sets of XLA options our programs are compiled with, one run each.")
     p.add_argument("--num-envs", type=int, default=2048)
     p.add_argument("--batch", type=int, default=4096)

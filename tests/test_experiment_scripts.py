@@ -60,6 +60,35 @@ def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
 
 
+def test_compile_bench_puts_each_option_set_first_once_in_enough_rounds():
+    import bench_compile
+    for n in (1, 2, 3):
+        for repeats in (1, n, n + 2):
+            order = bench_compile.compile_order(repeats, n)
+            assert len(order) == repeats
+            assert all(sorted(o) == list(range(n)) for o in order)  # each round compiles each set
+            firsts = [o[0] for o in order]
+            assert set(firsts) == set(range(min(repeats, n)))  # as many first places as rounds allow
+            if repeats >= n:
+                assert all(firsts.count(j) >= repeats // n for j in range(n))
+
+
+def test_xla_options_must_be_json_objects():
+    import argparse
+    from _args import json_object
+    assert json_object('{"xla_gpu_autotune_level": 0}') == {"xla_gpu_autotune_level": 0}
+    assert json_object("{}") == {}
+    for bad in ("[1]", '"x"', "3", "{oops"):
+        with pytest.raises(argparse.ArgumentTypeError, match="JSON"):
+            json_object(bad)
+    # Each script that takes option sets refuses one at parse time, before compiling anything.
+    for script, flag in (("bench_compile.py", "--xla-options"), ("trace_chunk.py", "--xla-options"),
+                         ("bench_throughput.py", "--our-xla-options")):
+        p = _run(script, "--out", "unused.json", flag, "{}", "[1]", timeout=300)
+        assert p.returncode == 2 and "a JSON object of XLA options is needed" in p.stderr, (
+            script, p.stderr[-2000:])
+
+
 class _StandInCLI:
     """`python -m srlar_jax.train` for the queue's tests, in-process and without training: it
     parses each command with the CLI's own parser (so every flag the queue writes must be one
