@@ -116,7 +116,8 @@ def hlo_scopes(hlo_text: str) -> dict[str, str]:
         m = _HLO_INSTRUCTION.match(line)
         if m:
             op, calls = _HLO_OP_NAME.search(line), _HLO_CALLS.search(line)
-            body.append((m.group(1), op.group(1) if op else "",
+            # Each instruction's own scope, read once: both passes below need it.
+            body.append((m.group(1), scope_of(op.group(1)) if op else "other",
                          calls.group(1) if calls else None))
 
     votes: dict[str, collections.Counter] = {}
@@ -125,8 +126,7 @@ def hlo_scopes(hlo_text: str) -> dict[str, str]:
         if comp not in votes:
             votes[comp] = collections.Counter()  # a guard against cycles
             c = collections.Counter()
-            for _, op, calls in comps.get(comp, []):
-                s = scope_of(op) if op else "other"
+            for _, s, calls in comps.get(comp, []):
                 if s != "other":
                     c[s] += 1
                 elif calls:
@@ -136,8 +136,7 @@ def hlo_scopes(hlo_text: str) -> dict[str, str]:
 
     out = {}
     for instrs in comps.values():
-        for name, op, calls in instrs:
-            s = scope_of(op) if op else "other"
+        for name, s, calls in instrs:
             if s == "other" and calls and inner(calls):
                 s = inner(calls).most_common(1)[0][0]
             if s != "other":
@@ -204,12 +203,14 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float,
     span_us = max(e["ts"] + e["dur"] for e in evs) - min(e["ts"] for e in evs)
     by_scope, count_scope = collections.Counter(), collections.Counter()
     by_name = collections.defaultdict(lambda: [0.0, 0, "", ""])
-    from_hlo_us = 0.0
+    from_hlo_us = graph_us = 0.0
     for e in evs:
         s = scope_of(_event_text(e))
         hlo_op = str((e.get("args") or {}).get("hlo_op", ""))
+        graph = in_command_buffer(e)
+        graph_us += e["dur"] if graph else 0.0
         # A command buffer's hlo_op names the graph, not the kernel: never placed.
-        if s == "other" and hlo and hlo_op in hlo and not in_command_buffer(e):
+        if s == "other" and hlo and hlo_op in hlo and not graph:
             s = hlo[hlo_op]
             from_hlo_us += e["dur"]
         by_scope[s] += e["dur"]
@@ -220,7 +221,6 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float,
         row[2] = s
         row[3] = hlo_op
     event_us = sum(by_scope.values())
-    graph_us = sum(e["dur"] for e in evs if in_command_buffer(e))
     return {
         "wall_ms_per_iteration": 1e3 * wall_seconds / iterations,
         "span_ms_per_iteration": span_us / 1e3 / iterations,
