@@ -5,20 +5,27 @@
         --out /tmp/compile.json                                             # CPU smoke test
 
 By default the CLI compiles two programs per run (`train.compiled_seed_functions`): init
-(network init, anchor set, the random-action prefill) and the chunk (`Trainer.run_chunk`: the
-chunk's iterations and its evaluation), the chunk in a thread beside init. So the first
-training step comes after the longer of (init's compile + init's run) and the chunk's
-compile. With `--split-evaluation` the chunk is two programs (`train.compiled_chunk_parts`:
-the iterations, then the evaluation), compiled one after the other in that thread: the first
-step waits only on the training part's compile, and the evaluation's need only end before
-the first chunk does. This script lowers and compiles, one after another in one process, for
-each variant (the training phase's plain SAC; retraining with srlar, from the shipped pi_pre
-as the CLI loads it), with the seeds axis vmapped as the CLI does:
+(`Trainer.start`: networks, the anchor set, an empty buffer; no physics) and the chunk
+(`Trainer.run_chunk`: the chunk's iterations and its evaluation), the chunk in a thread beside
+init. The chunk program's first call is the random-action prefill (its `prefill` argument
+True), so the first training step comes after the longer of init's compile and run and the
+chunk's compile, then the prefill. (Until session 41 init held the prefill, a second
+compile of the physics step beside the chunk's.) With `--split-evaluation` the chunk is two
+programs (`train.compiled_chunk_parts`: the iterations, then the evaluation), compiled one
+after the other in that thread: the first step waits only on the training part's compile,
+and the evaluation's need only end before the first chunk does. This script lowers and
+compiles, one after another in one process, for each variant (the training phase's plain
+SAC; retraining with srlar, from the shipped pi_pre as the CLI loads it), with the seeds axis
+vmapped as the CLI does:
 
-- init: `vmap(trainer.init)` (compile only; running it is the prefill);
-- chunk: `vmap(trainer.run_chunk)`, its state donated: the one-program chunk (the default);
-- train_chunk: `vmap(trainer.train_chunk)`, its state donated: the split's training part;
-- evaluate: `vmap(trainer.evaluate_chunk)`: the split's evaluation part.
+- init: `vmap(trainer.start)`;
+- chunk: `vmap(trainer.run_chunk)` with its prefill flag, its state donated: the one-program
+  chunk (the default);
+- train_chunk: `vmap(trainer.train_chunk)` with its flag, its state donated: the split's
+  training part;
+- evaluate: `vmap(trainer.evaluate_chunk)`: the split's evaluation part;
+- init_prefill (only when named in --programs): `vmap(trainer.init)`, init with the prefill
+  in its own program, as the CLI compiled it until session 41.
 
 Each figure is the median of --repeats fresh compiles (`jax.clear_caches()` between them; no
 persistent compilation cache), in seconds, written to --out with the device kind.
@@ -42,7 +49,7 @@ from srlar_jax import train
 from srlar_jax.config import SIZES
 
 
-PROGRAMS = ("init", "chunk", "train_chunk", "evaluate")
+PROGRAMS = ("init", "chunk", "train_chunk", "evaluate", "init_prefill")
 
 
 def compile_order(repeats: int, n: int) -> list[list[int]]:
@@ -66,14 +73,15 @@ def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
     cfg = variant_config(name, args.env, args.size, num_seeds=args.seeds)
     trainer = variant_trainer(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
-    v_init = jax.jit(jax.vmap(trainer.init))
-    rs = jax.eval_shape(v_init, keys)
+    start, chunk = train.compiled_seed_functions(trainer)
+    rs, flag = jax.eval_shape(start, keys), train.abstract_flag()
     train_chunk, evaluate = train.compiled_chunk_parts(trainer)
     programs = {
-        "init_s": (v_init, (keys,)),
-        "chunk_s": (jax.jit(jax.vmap(trainer.run_chunk), donate_argnums=0), (rs,)),
-        "train_chunk_s": (train_chunk, (rs,)),
+        "init_s": (start, (keys,)),
+        "chunk_s": (chunk, (rs, flag)),
+        "train_chunk_s": (train_chunk, (rs, flag)),
         "evaluate_s": (evaluate, (rs.sac, keys)),
+        "init_prefill_s": (jax.jit(jax.vmap(trainer.init)), (keys,)),
     }
     programs = {k: v for k, v in programs.items() if k[:-2] in args.programs}
     times = [{k: [] for k in programs} for _ in option_sets]
@@ -107,8 +115,8 @@ def main():
     p.add_argument("--variants", nargs="+", default=["train_sac", "srlar"], choices=VARIANTS)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--programs", nargs="+", choices=PROGRAMS, default=list(PROGRAMS),
-                   help="which programs to compile (default all)")
+    p.add_argument("--programs", nargs="+", choices=PROGRAMS, default=list(PROGRAMS[:4]),
+                   help="which programs to compile (default all but init_prefill)")
     p.add_argument("--xla-options", nargs="+", type=json_object, default=[{}], metavar="JSON",
                    help="XLA option sets, each a JSON object given to every program's compile "
                         "(Lowered.compile's compiler_options; also exec_time_optimization_effort "

@@ -54,22 +54,25 @@ def main():
     for name, c, mesh in (("plain", cfg, None),
                           ("sharded", sharded_cfg, parallel.make_mesh(sharded_cfg))):
         trainer = train.make_trainer(c, initial, mesh)
-        init, chunk = train.compiled_seed_functions(trainer)
+        start, chunk = train.compiled_seed_functions(trainer)
         t0 = time.time()
-        rs = jax.block_until_ready(init(keys))
+        rs = jax.block_until_ready(start(keys))
         t_init = time.time() - t0
         t0 = time.time()
-        chunk = chunk.lower(rs).compile()
+        chunk = chunk.lower(rs, train.abstract_flag()).compile()
         t_compile = time.time() - t0
-        rs, m = chunk(rs)
+        rs, _ = chunk(rs, train.prefill_flag(trainer, True))  # the prefill
+        flag = train.prefill_flag(trainer, False)
+        rs, m = chunk(rs, flag)
         jax.block_until_ready(m)
-        paths[name] = dict(chunk=chunk, rs=rs, times=[], init_s=t_init, compile_s=t_compile)
+        paths[name] = dict(chunk=chunk, rs=rs, times=[], init_s=t_init, compile_s=t_compile,
+                           flag=flag)
         print(f"{name}: init {t_init:.1f}s, compile {t_compile:.1f}s", flush=True)
 
     for i in range(a.chunks):
         for name, st in paths.items():
             t0 = time.time()
-            st["rs"], m = st["chunk"](st["rs"])
+            st["rs"], m = st["chunk"](st["rs"], st["flag"])
             jax.block_until_ready(m)
             st["times"].append(time.time() - t0)
         print(f"chunk {i + 1}: " + ", ".join(f"{n} {s['times'][-1]:.3f}s" for n, s in paths.items()),

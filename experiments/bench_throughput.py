@@ -411,27 +411,31 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
-    init, chunk = train_lib.compiled_seed_functions(trainer)
+    start, chunk = train_lib.compiled_seed_functions(trainer)
     if split:
         chunk, evaluate = train_lib.compiled_chunk_parts(trainer)
     keys = train_lib.seed_keys(cfg)
     t1 = time.perf_counter()
-    # Started as the CLI starts a run: the chunk program compiles in a thread beside init's
-    # compile and the prefill, so the first step waits for the longer of the two; with
+    # Started as the CLI starts a run: the chunk program compiles in a thread beside start's
+    # compile and run (networks, an empty buffer), then its first call is the prefill; with
     # --split-evaluation the evaluation's program compiles after it, beside the first chunk.
-    abstract = jax.eval_shape(init, keys)
+    abstract = jax.eval_shape(start, keys)
     compiling = cli._BackgroundCompile(
-        (chunk, (abstract,)), *([(evaluate, (abstract.sac, keys))] if split else []),
+        (chunk, (abstract, train_lib.abstract_flag())),
+        *([(evaluate, (abstract.sac, keys))] if split else []),
         compiler_options=xla_options or None)
-    init = init.lower(keys).compile(xla_options or None)
-    rs = jax.block_until_ready(init(keys))  # compile + prefill
+    start = start.lower(keys).compile(xla_options or None)
+    rs = jax.block_until_ready(start(keys))
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
+    t_ready = time.perf_counter()
+    rs = jax.block_until_ready(chunk(rs, train_lib.prefill_flag(trainer, True))[0])
     t3 = time.perf_counter()
     program_bytes = program_memory_bytes(chunk)
-    log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init + prefill {t2 - t1:.1f}s, "
-        f"compile {t_compile:.1f}s (beside init); first training step at {t3 - t0:.1f}s")
-    step, chunks = cli._ChunkStep(chunk, compiling, split), []
+    log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init {t2 - t1:.1f}s, "
+        f"compile {t_compile:.1f}s (beside init), prefill {t3 - t_ready:.1f}s; first training "
+        f"step at {t3 - t0:.1f}s")
+    step, chunks = cli._ChunkStep(chunk, compiling, split, train_lib.prefill_flag(trainer, False)), []
     for c in range(cfg.num_chunks):
         tc = time.perf_counter()
         rs, m = step(rs)
@@ -457,6 +461,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
             "encoder_update_every": encoder_update_every, "xla_options": xla_options or {},
             "config": dataclasses.asdict(cfg),
             "build_seconds": t1 - t0, "init_seconds": t2 - t1, "compile_seconds": t_compile,
+            "prefill_seconds": t3 - t_ready,
             "split_evaluation": split, "evaluate_compile_seconds": step.evaluate_compile_seconds,
             "compile_beside_init": True, "time_to_first_step": t3 - t0,
             "program_memory_bytes": program_bytes, "total_seconds": total,

@@ -258,29 +258,32 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
-    init, _ = train_lib.compiled_seed_functions(trainer)
+    start, _ = train_lib.compiled_seed_functions(trainer)
     chunk, _ = train_lib.compiled_chunk_parts(trainer)
     keys = train_lib.seed_keys(cfg)
     t0 = time.perf_counter()
-    init = init.lower(keys).compile(xla or None)
-    rs = jax.block_until_ready(init(keys))
+    start = start.lower(keys).compile(xla or None)
+    rs = jax.block_until_ready(start(keys))
     t1 = time.perf_counter()
-    chunk = chunk.lower(rs).compile(xla or None)
+    chunk = chunk.lower(rs, train_lib.abstract_flag()).compile(xla or None)
     t2 = time.perf_counter()
+    rs = jax.block_until_ready(chunk(rs, train_lib.prefill_flag(trainer, True))[0])
+    t3 = time.perf_counter()
     hlo_text = chunk.as_text()
     hlo = hlo_scopes(hlo_text)
-    bench.log(f"  {method} {xla or 'defaults'}: init + prefill {t1 - t0:.1f}s, train chunk "
-              f"compile {t2 - t1:.1f}s")
-    rs, m, _ = jax.block_until_ready(chunk(rs))  # warm-up
+    bench.log(f"  {method} {xla or 'defaults'}: init {t1 - t0:.1f}s, train chunk compile "
+              f"{t2 - t1:.1f}s, prefill {t3 - t2:.1f}s")
+    train = train_lib.prefill_flag(trainer, False)
+    rs, m, _ = jax.block_until_ready(chunk(rs, train))  # warm-up
     times = []
     for _ in range(args.repeats):
         t = time.perf_counter()
-        rs, m, _ = jax.block_until_ready(chunk(rs))
+        rs, m, _ = jax.block_until_ready(chunk(rs, train))
         times.append(time.perf_counter() - t)
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             t = time.perf_counter()
-            rs, m, _ = jax.block_until_ready(chunk(rs))
+            rs, m, _ = jax.block_until_ready(chunk(rs, train))
             traced = time.perf_counter() - t
         trace = read_trace(d, args.iterations, traced, hlo)
         found = perfetto_file(d)
@@ -316,7 +319,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     return {"method": method, "xla_options": xla, "num_envs": cfg.num_envs,
             "batch_size": cfg.batch_size, "grad_updates_per_iteration":
             cfg.grad_updates_per_iteration, "iterations": args.iterations,
-            "init_seconds": t1 - t0, "compile_seconds": t2 - t1,
+            "init_seconds": t1 - t0, "compile_seconds": t2 - t1, "prefill_seconds": t3 - t2,
             "chunk_seconds": times, "median_ms_per_iteration": 1e3 * med / args.iterations,
             "env_steps_per_second": cfg.steps_per_iteration * args.iterations / med,
             "traced_seconds": traced, "critic_loss_finite": finite,

@@ -340,19 +340,20 @@ class _BackgroundCompile:
 
 class _ChunkStep:
     """One chunk of a run as the training loop calls it, `step(rs) -> (rs, metrics)`, with the
-    chunk's compiled program. With `split` (--split-evaluation) that program returns the
+    chunk's compiled program (its prefill argument False). With `split` (--split-evaluation) that program returns the
     evaluation's key beside them, and the evaluation runs as a program of its own:
     `compiling`'s second, compiled beside the first chunk and waited for only when the first
     evaluation is due; `evaluate_compile_seconds` then says how long its compile took."""
 
-    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool):
+    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool, train_flag):
         self.chunk, self._compiling, self.split = chunk, compiling, split
+        self._flag = train_flag  # the chunk program's prefill argument: False
         self._evaluate, self.evaluate_compile_seconds = None, None
 
     def __call__(self, rs):
         if not self.split:
-            return self.chunk(rs)
-        rs, m, k_eval = self.chunk(rs)
+            return self.chunk(rs, self._flag)
+        rs, m, k_eval = self.chunk(rs, self._flag)
         if self._evaluate is None:
             self._evaluate, self.evaluate_compile_seconds = self._compiling.result(1)
         m.update(self._evaluate(rs.sac, k_eval))
@@ -448,19 +449,21 @@ def _main(argv=None) -> int:
 
     trainer = train_lib.make_trainer(cfg, initial, mesh)
     layout = train_lib.seed_layout(trainer)
-    init, chunk = train_lib.compiled_seed_functions(trainer, layout)
+    start, chunk = train_lib.compiled_seed_functions(trainer, layout)
     if args.split_evaluation:
         chunk, evaluate = train_lib.compiled_chunk_parts(trainer, layout)
     keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
     done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()
-    abstract = jax.eval_shape(init, keys)
-    # The chunk program compiles in a thread (XLA releases the GIL) while init and the prefill
-    # run: the first training step comes after the longer of the two, not their sum. With
-    # --split-evaluation the evaluation's program compiles after it, beside the first chunk's
-    # training, and is waited for only when the first evaluation is due.
-    compiling = _BackgroundCompile((chunk, (abstract,)),
+    abstract = jax.eval_shape(start, keys)
+    # The chunk program compiles in a thread (XLA releases the GIL) while `start` (networks,
+    # an empty buffer; no physics) compiles and runs. The prefill is that chunk program's
+    # first call (`prefill_flag` True), so the physics step and the update compile once, in
+    # one program, and nothing else competes with that compile for long. With
+    # --split-evaluation the evaluation's program compiles after it, beside the prefill and
+    # the first chunk's training, and is waited for only when the first evaluation is due.
+    compiling = _BackgroundCompile((chunk, (abstract, train_lib.abstract_flag())),
                                    *([(evaluate, (abstract.sac, keys))] if args.split_evaluation else []))
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
@@ -479,17 +482,24 @@ def _main(argv=None) -> int:
         start_chunk = int(done[-1].name.split("_")[1])
         print(f"  resuming from {done[-1]} (chunk {start_chunk} of {cfg.num_chunks})", flush=True)
     else:
-        init_compiled = init.lower(keys).compile()
+        start_compiled = start.lower(keys).compile()
         parallel.barrier("init compiled")  # every process's first collective at once
-        rs = jax.block_until_ready(init_compiled(keys))
+        rs = jax.block_until_ready(start_compiled(keys))
         start_chunk = 0
     t_init = time.time() - t0
     chunk, t_compile = compiling.result()
-    step = _ChunkStep(chunk, compiling, args.split_evaluation)
+    step = _ChunkStep(chunk, compiling, args.split_evaluation,
+                      train_lib.prefill_flag(trainer, False))
     parallel.barrier("chunk compiled")
+    prefill_note = ""
+    if not done:
+        t = time.time()
+        rs = jax.block_until_ready(chunk(rs, train_lib.prefill_flag(trainer, True))[0])
+        prefill_note = (f", prefill {time.time() - t:.1f}s ({_fmt_steps(cfg.prefill_iterations * cfg.steps_per_iteration)} "
+                        "random-action env steps per seed)")
     t_first = time.time() - t0
-    print(f"  init + prefill {t_init:.1f}s, compile {t_compile:.1f}s (beside init); first "
-          f"training step at {t_first:.1f}s", flush=True)
+    print(f"  init {t_init:.1f}s, compile {t_compile:.1f}s (beside init){prefill_note}; "
+          f"first training step at {t_first:.1f}s", flush=True)
 
     csv_path = run_dir / "metrics.csv"
     writer, kept_rows = None, []

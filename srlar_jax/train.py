@@ -9,7 +9,9 @@ transitions into the device replay buffer, samples `grad_updates_per_iteration` 
 once and scans the SAC update over them. A *chunk* is `iterations_per_chunk` iterations
 (a `lax.scan`) followed by an evaluation; the host sees the run only between chunks (progress,
 metrics CSV, checkpoints). `make_trainer` exposes `init` and `run_chunk` for that loop; the CLI
-is `python -m srlar_jax.train` (see `main`).
+is `python -m srlar_jax.train` (see `main`). The CLI starts a run with `start` (no physics)
+and runs the replay prefill as the chunk program's first call (`run_chunk(rs, prefill)` with a
+traced flag), so the physics step and the update are compiled once, in one program.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 from flax import struct
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from srlar_jax import envs, parallel, replay, retrain, sero as sero_lib
 from srlar_jax.config import Config
@@ -89,6 +91,9 @@ class Trainer(NamedTuple):
     # (SACState, key) -> evaluation metrics; one seed each.
     train_chunk: Callable[[RunState], tuple[RunState, dict, jax.Array]] | None = None
     evaluate_chunk: Callable[[SACState, jax.Array], dict] | None = None
+    # init without its prefill (no physics): the CLI's start, the prefill then run by the
+    # chunk's own program (`train_chunk(rs, prefill=True)`).
+    start: Callable[[jax.Array], RunState] | None = None
 
 
 def _all_finite(tree) -> jax.Array:
@@ -171,20 +176,26 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 
     repeat = config.prefill_action_repeat
 
-    def collect(sac_state, env_state, episodes, start, key, random_actions: bool, held=None):
+    def collect(sac_state, env_state, episodes, start, key, random_actions, held=None):
         """`unroll_length` steps of every env, by the policy or uniform random actions (each
         held for `prefill_action_repeat` steps of its episode; `held` carries the actions
-        being held from one call to the next). Returns the last actions too."""
+        being held from one call to the next). `random_actions`: a Python bool, or a traced
+        bool scalar (the chunk program's `prefill`: both kinds of action are computed and one
+        is selected, so one compiled program serves both). Returns the last actions too."""
         def one(carry, k):
             env_state, episodes, held = carry
-            if random_actions:
-                action = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
+            if random_actions is not False:
+                rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
                 if repeat > 1:
                     fresh = (env_state.info["steps"] % repeat) == 0
-                    action = jnp.where(fresh[:, None], action, held)
-            else:
+                    rand = jnp.where(fresh[:, None], rand, held)
+            if random_actions is not True:
                 action = sac.policy(sac_state.policy_params, sac_state.normalizer,
                                     env_state.obs, k)
+            if random_actions is True:
+                action = rand
+            elif random_actions is not False:
+                action = jnp.where(random_actions, rand, action)
             env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
             return (env_state, episodes, action), (tr, fin)
 
@@ -208,8 +219,11 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         (experiments/results/2026-12-13-retrain/README.md, run 9)."""
         if use_sero and recover:
             trs = sero.label(sstate, sac_state, trs, key)
-        elif use_sero and not prefill:
+        elif use_sero and prefill is False:
             sstate = sero.observe(sstate, sac_state, trs.obs, key)
+        elif use_sero and prefill is not True:  # traced: the chunk program's flag
+            sstate = jax.lax.cond(prefill, lambda: sstate,
+                                  lambda: sero.observe(sstate, sac_state, trs.obs, key))
         if label_returns:
             trs = retrainer.label_returns(sac_state, rstate, trs)
             rstate = retrainer.observe_returns(rstate, trs)
@@ -256,9 +270,12 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         carry, m = jax.lax.scan(group, (sac_state, rstate), grouped)
         return carry, jax.tree.map(jnp.mean, m)
 
-    def init(key) -> RunState:
-        """Fresh networks and envs, and a buffer prefilled with random-action transitions."""
-        k_sac, k_env, k_pre, k_ret, key = jax.random.split(key, 5)
+    def start(key) -> RunState:
+        """A fresh run before its prefill: networks (pi_pre's in retraining), the retraining
+        and SeRO states, an empty buffer. The envs are zeros of their state's shape, no physics
+        (so this program compiles in seconds): the prefill (`train_chunk(rs, prefill=True)`,
+        or `init`, which is both) starts them from reset states."""
+        k_sac, k_ret, key = jax.random.split(key, 3)
         sac_state = sac.init(k_sac)
         if initial_networks is not None:
             # The loaded policy is also pi_pre, the frozen reference of the KL term (Eq. 3).
@@ -268,28 +285,18 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                 reference_normalizer=initial_networks["normalizer"])
         rstate = retrainer.init(sac_state, k_ret) if recover else None
         sstate = sero.init(variance_max) if use_sero else None
-        start = shard_data(v_reset(jax.random.split(k_env, n_envs)))
+        env_shape = jax.eval_shape(lambda k: v_reset(jax.random.split(k, n_envs)), key)
+        env_state = shard_data(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), env_shape))
         buf = buffer.init(example_transition())
         buf = buf.replace(data=shard_data(buf.data))
+        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs),
+                        jnp.zeros((), jnp.int32), key, rstate, sstate)
 
-        def prefill(carry, k):
-            sac_state, rstate, sstate, buf, env_state, episodes, held = carry
-            k_col, k_store = jax.random.split(k)
-            env_state, episodes, trs, _, held = collect(sac_state, env_state, episodes, start,
-                                                        k_col, random_actions=True, held=held)
-            sac_state, rstate, sstate, buf = store(sac_state, rstate, sstate, buf, trs, k_store,
-                                                   prefill=True)
-            return (sac_state, rstate, sstate, buf, env_state, episodes, held), None
-
-        carry = (sac_state, rstate, sstate, buf, start, EpisodeStats.zeros(n_envs),
-                 jnp.zeros((n_envs, env.action_size)))
-        n_pre = config.prefill_iterations
-        if n_pre:
-            carry, _ = jax.lax.scan(prefill, carry, jax.random.split(k_pre, n_pre))
-        sac_state, rstate, sstate, buf, env_state, _, _ = carry
-        steps = jnp.asarray(n_pre * config.steps_per_iteration, jnp.int32)
-        return RunState(sac_state, buf, env_state, EpisodeStats.zeros(n_envs), steps, key, rstate,
-                        sstate)
+    def init(key) -> RunState:
+        """Fresh networks and envs, and a buffer prefilled with random-action transitions:
+        `start` then the prefill (`prefill_iterations` iterations of random actions, no
+        updates), the same computation the CLI runs as `train_chunk(start(key), True)`."""
+        return chunk_loop(start(key), True)[0]
 
     def evaluate(sac_state: SACState, key) -> dict:
         """Deterministic-policy episodes from fresh resets; recovery figures included."""
@@ -321,6 +328,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 
         k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
         (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
+        return evaluation_summary(acc)
+
+    def evaluation_summary(acc: dict) -> dict:
+        """`evaluate`'s metrics from its per-episode sums."""
         returned = acc["returned"].astype(jnp.float32)
         return {
             "eval/return": jnp.mean(acc["ret"]),
@@ -337,37 +348,87 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         g, b = config.grad_updates_per_iteration, config.batch_size
         return shard_data(buffer.sample(buf, key, b, num_batches=g), axis=1)
 
-    def iteration(carry, _):
-        rs, start = carry
+    n_pre, ipc = config.prefill_iterations, config.iterations_per_chunk
+
+    def iteration(carry, prefill, no_updates):
+        """One iteration; with `prefill` (a Python bool, or the chunk program's traced flag)
+        its actions are random and it takes no gradient step (the replay prefill), reporting
+        `no_updates` (zeros of the update's metrics) instead. `carry`: (RunState, restart
+        states, held prefill actions, sums of the update's and the finished episodes' metrics)."""
+        rs, start, held, sums = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
         # The scopes name the stages in a profile's kernels (experiments/trace_chunk.py).
         with jax.named_scope("collect"):
-            env_state, episodes, trs, fin, _ = collect(rs.sac, rs.env_state, rs.episodes,
-                                                       start, k_col, random_actions=False)
+            env_state, episodes, trs, fin, held = collect(
+                rs.sac, rs.env_state, episodes=rs.episodes, start=start, key=k_col,
+                random_actions=prefill, held=held)
         with jax.named_scope("store"):
             sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
-                                                   k_store)
-        with jax.named_scope("sample"):
-            batches = sample(buf, k_sample)
-        with jax.named_scope("updates"):
-            (sac_state, rstate), step_metrics = updates(sac_state, rstate, batches, k_upd)
+                                                   k_store, prefill=prefill)
+
+        def learn():
+            with jax.named_scope("sample"):
+                batches = sample(buf, k_sample)
+            with jax.named_scope("updates"):
+                return updates(sac_state, rstate, batches, k_upd)
+
+        if prefill is False:
+            (sac_state, rstate), step_metrics = learn()
+        elif prefill is True:
+            step_metrics = no_updates
+        else:
+            (sac_state, rstate), step_metrics = jax.lax.cond(
+                prefill, lambda: ((sac_state, rstate), no_updates), learn)
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
-        return (rs, start), (step_metrics, fin)
+        sums = jax.tree.map(lambda a, b: a + b.astype(a.dtype), sums, (step_metrics, fin))
+        return rs, start, held, sums
 
-    def train_chunk(rs: RunState) -> tuple[RunState, dict, jax.Array]:
-        """`run_chunk` without its evaluation: `iterations_per_chunk` iterations; returns the
-        new state, the training metrics and the key the chunk's evaluation draws from."""
-        TRACE_COUNTS["run_chunk"] += 1
+    def chunk_loop(rs: RunState, prefill=False):
+        """The chunk's iterations: `iterations_per_chunk` training ones, or with `prefill` the
+        run's `prefill_iterations` random-action ones, from reset envs. `prefill` is a Python
+        bool, or a traced bool scalar: then one program (one compile of the physics step and
+        the update) runs both, and its loop's trip count is read on the device. Returns the
+        new state, the iterations' (SAC metrics, finished-episode) sums and the evaluation key."""
         key, k_start, k_eval = jax.random.split(rs.key, 3)
         # Finished envs restart from these states; drawn anew each chunk for diversity.
         start = shard_data(v_reset(jax.random.split(k_start, n_envs)))
-        (rs, _), (sac_m, fin) = jax.lax.scan(iteration, (rs.replace(key=key), start), None,
-                                             length=config.iterations_per_chunk)
-        fin = jax.tree.map(jnp.sum, fin)
+        env_state, episodes = rs.env_state, rs.episodes
+        if prefill is True:
+            env_state = start
+        elif prefill is not False:
+            env_state = jax.tree.map(lambda a, b: jnp.where(prefill, a, b), start, env_state)
+        rs = rs.replace(key=key, env_state=env_state)
+        zeros = lambda tree: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)  # noqa: E731
+        # The update's metrics, by shape alone (no physics traced): zeros in a prefill.
+        no_updates = zeros(jax.eval_shape(
+            lambda: updates(rs.sac, rs.retrain, sample(rs.buffer, key), key)[1]))
+        finished = {"episodes": jnp.zeros((), jnp.int32), "return": jnp.zeros(()),
+                    "true_return": jnp.zeros(()), "length": jnp.zeros(()),
+                    "returned": jnp.zeros(())}
+        carry = (rs, start, jnp.zeros((n_envs, env.action_size)), (no_updates, finished))
+        trips = {True: n_pre, False: ipc}[prefill] if isinstance(prefill, bool) else (
+            jnp.where(prefill, n_pre, ipc))
+        rs, _, _, sums = jax.lax.fori_loop(
+            0, trips, lambda i, c: iteration(c, prefill, no_updates), carry)
+        if prefill is not False:
+            # As the run's first chunk sees them: episode sums from the end of the prefill on.
+            zero = EpisodeStats.zeros(n_envs)
+            episodes = zero if prefill is True else jax.tree.map(
+                lambda a, b: jnp.where(prefill, a, b), zero, rs.episodes)
+            rs = rs.replace(episodes=episodes)
+        return rs, sums, k_eval
+
+    def train_chunk(rs: RunState, prefill=False) -> tuple[RunState, dict, jax.Array]:
+        """`run_chunk` without its evaluation: `iterations_per_chunk` iterations; returns the
+        new state, the training metrics and the key the chunk's evaluation draws from. With
+        `prefill` (True, or a traced bool: see `chunk_loop`) it is the run's prefill instead,
+        from `start`'s state, and its metrics mean nothing."""
+        TRACE_COUNTS["run_chunk"] += 1
+        rs, (sac_m, fin), k_eval = chunk_loop(rs, prefill)
         n_ep = jnp.maximum(fin["episodes"], 1)
         # SAC's metrics get a sac/ prefix; the retraining step's are already namespaced.
-        metrics = {(k if "/" in k else f"sac/{k}"): jnp.mean(v) for k, v in sac_m.items()}
+        metrics = {(k if "/" in k else f"sac/{k}"): v / ipc for k, v in sac_m.items()}
         metrics.update({
             "env_steps": rs.env_steps,
             "train/episodes": fin["episodes"],
@@ -392,12 +453,23 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         metrics["nonfinite/eval_return"] = 1.0 - _all_finite(metrics["eval/return"])
         return metrics
 
-    def run_chunk(rs: RunState) -> tuple[RunState, dict]:
+    def run_chunk(rs: RunState, prefill=False) -> tuple[RunState, dict]:
         """`iterations_per_chunk` iterations then one evaluation; returns flat scalar metrics.
         The same as `train_chunk` then `evaluate_chunk`, which the CLI compiles as two programs
-        (`compiled_chunk_parts`) so that the evaluation's compile need not delay training."""
-        rs, metrics, k_eval = train_chunk(rs)
-        metrics.update(evaluate_chunk(rs.sac, k_eval))
+        (`compiled_chunk_parts`) so that the evaluation's compile need not delay training.
+        With `prefill` the run's prefill (see `train_chunk`), and no evaluation: its metrics
+        are zeros."""
+        rs, metrics, k_eval = train_chunk(rs, prefill)
+        if prefill is False:
+            metrics.update(evaluate_chunk(rs.sac, k_eval))
+            return rs, metrics
+        n = config.num_eval_envs
+        f, b = jnp.zeros(n), jnp.zeros(n, bool)
+        skip = evaluation_summary(dict(alive=b, ret=f, true_ret=f, length=f, vel=f, returned=b,
+                                       steps_to_return=f))
+        skip["nonfinite/eval_return"] = jnp.zeros(())
+        metrics.update(skip if prefill is True else jax.lax.cond(
+            prefill, lambda: skip, lambda: evaluate_chunk(rs.sac, k_eval)))
         return rs, metrics
 
     def update(sac_state, rstate, batch, key):
@@ -409,7 +481,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             sac_state, env_state, episodes, start, key, random_actions=False)[:4],
         store, sample, update, updates)
     return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages,
-                   train_chunk, evaluate_chunk)
+                   train_chunk, evaluate_chunk, start)
 
 
 def make_train(config: Config, initial_networks: dict | None = None
@@ -477,43 +549,67 @@ def place(trainer: Trainer, run_state: RunState) -> RunState:
 def seed_layout(trainer: Trainer):
     """(the seeds' sharding, the RunState's shardings) on the trainer's mesh; (None, None)
     without one. Pass it to `compiled_seed_functions` and `compiled_chunk_parts` to build both
-    from one trace of init."""
+    from one trace of `start`."""
     mesh = trainer.mesh
     if mesh is None:
         return None, None
-    shape = jax.eval_shape(jax.vmap(trainer.init, spmd_axis_name="seeds"),
+    shape = jax.eval_shape(jax.vmap(trainer.start, spmd_axis_name="seeds"),
                            jax.ShapeDtypeStruct((trainer.config.num_seeds, 2), jnp.uint32))
     return parallel.seeds_sharding(mesh), parallel.run_state_shardings(mesh, shape)
 
 
-def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=()):
-    """fn vmapped over seeds and jitted; on the trainer's mesh with those shardings, the seeds'
-    axis named "seeds" for the functions' sharding constraints."""
+def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=(), in_axes=0):
+    """fn vmapped over seeds (`in_axes`) and jitted; on the trainer's mesh with those
+    shardings, the seeds' axis named "seeds" for the functions' sharding constraints."""
     if trainer.mesh is None:
-        return jax.jit(jax.vmap(fn), donate_argnums=donate)
-    return jax.jit(jax.vmap(fn, spmd_axis_name="seeds"), in_shardings=in_shardings,
-                   out_shardings=out_shardings, donate_argnums=donate)
+        return jax.jit(jax.vmap(fn, in_axes=in_axes), donate_argnums=donate)
+    return jax.jit(jax.vmap(fn, in_axes=in_axes, spmd_axis_name="seeds"),
+                   in_shardings=in_shardings, out_shardings=out_shardings, donate_argnums=donate)
+
+
+def prefill_flag(trainer: Trainer, prefill: bool) -> jax.Array:
+    """The `prefill` argument of the programs of `compiled_seed_functions` and
+    `compiled_chunk_parts`: True for the run's prefill (once, on `start`'s state), False for
+    every chunk after it. One flag for all seeds; replicated over the trainer's mesh."""
+    x = np.asarray(prefill, bool)
+    if trainer.mesh is None:
+        return jnp.asarray(x)
+    return parallel.global_array(x, NamedSharding(trainer.mesh, PartitionSpec()))
+
+
+def abstract_flag() -> jax.ShapeDtypeStruct:
+    """`prefill_flag`'s shape, to lower the chunk programs with."""
+    return jax.ShapeDtypeStruct((), jnp.bool_)
 
 
 def compiled_seed_functions(trainer: Trainer, layout=None):
-    """init and run_chunk vmapped over seeds and jitted; the run state is donated.
+    """`start` and `run_chunk` vmapped over seeds and jitted; the run state is donated.
 
-    With the trainer's mesh the run state is laid out by
-    `parallel.run_state_shardings` (seeds over "seeds"; envs and buffer rows over "data") and
-    stays so from chunk to chunk. `layout`: `seed_layout(trainer)`, if already at hand."""
+    A run is `rs = start(keys)`, then `rs, _ = chunk(rs, prefill_flag(trainer, True))` (the
+    prefill: random actions into the buffer, no updates, no evaluation), then
+    `rs, metrics = chunk(rs, prefill_flag(trainer, False))` per chunk. The prefill runs in
+    the chunk's own program so that the physics step and the update compile once, and the
+    first program (`start`) compiles in seconds beside it. With the trainer's mesh the run
+    state is laid out by `parallel.run_state_shardings` (seeds over "seeds"; envs and buffer
+    rows over "data") and stays so from chunk to chunk. `layout`: `seed_layout(trainer)`, if
+    already at hand."""
     keys, state = layout or seed_layout(trainer)
-    return (_jit_over_seeds(trainer, trainer.init, keys, state),
-            _jit_over_seeds(trainer, trainer.run_chunk, (state,), (state, keys), donate=0))
+    flag = None if trainer.mesh is None else NamedSharding(trainer.mesh, PartitionSpec())
+    return (_jit_over_seeds(trainer, trainer.start, keys, state),
+            _jit_over_seeds(trainer, trainer.run_chunk, (state, flag), (state, keys), donate=0,
+                            in_axes=(0, None)))
 
 
 def compiled_chunk_parts(trainer: Trainer, layout=None):
     """`Trainer.train_chunk` and `Trainer.evaluate_chunk` vmapped over seeds and jitted, laid out
-    as `compiled_seed_functions` lays out the chunk (the run state donated to the first). The
-    two together compute what its chunk does, in two programs: the evaluation's (a second MJX
-    rollout, about a third of the chunk's compile) can compile while training runs."""
+    as `compiled_seed_functions` lays out the chunk (the run state donated to the first, which
+    takes `prefill_flag` beside it and runs the prefill too). The two together compute what its
+    chunk does, in two programs: the evaluation's (a second MJX rollout, about a third of the
+    chunk's compile) can compile while training runs."""
     keys, state = layout or seed_layout(trainer)
-    return (_jit_over_seeds(trainer, trainer.train_chunk, (state,), (state, keys, keys),
-                            donate=0),
+    flag = None if trainer.mesh is None else NamedSharding(trainer.mesh, PartitionSpec())
+    return (_jit_over_seeds(trainer, trainer.train_chunk, (state, flag), (state, keys, keys),
+                            donate=0, in_axes=(0, None)),
             _jit_over_seeds(trainer, trainer.evaluate_chunk,
                             (None if state is None else state.sac, keys), keys))
 

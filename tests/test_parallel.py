@@ -80,10 +80,10 @@ def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
                        buffer_size=4000, min_replay_size=64, num_evals=3, num_eval_envs=4,
                        num_seeds=2, episode_length=30, devices=4, seed_devices=2)
         trainer = train.make_trainer(cfg, mesh=parallel.make_mesh(cfg))
-        init, chunk = train.compiled_seed_functions(trainer)
-        rs = init(train.seed_keys(cfg))
+        start, chunk = train.compiled_seed_functions(trainer)
+        rs, _ = chunk(start(train.seed_keys(cfg)), train.prefill_flag(trainer, True))
         for _ in range(2):
-            rs, m = chunk(rs)
+            rs, m = chunk(rs, train.prefill_flag(trainer, False))
         out["traces"] = train.TRACE_COUNTS["run_chunk"]
         out["obs_spec"] = list(rs.env_state.obs.sharding.spec)
         out["buffer_spec"] = list(rs.buffer.data.obs.sharding.spec)

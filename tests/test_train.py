@@ -42,19 +42,25 @@ def runs():
     again = chunked(keys[0])
     traces = train.TRACE_COUNTS["run_chunk"] - before
     vmapped = jax.device_get(jax.jit(jax.vmap(train.make_train(TINY)))(keys))
-    # The CLI's path: all seeds, the chunk's training and its evaluation as two programs.
-    v_init, _ = train.compiled_seed_functions(trainer)
+    # The CLI's path: all seeds from `start`, the prefill as the chunk program's first call,
+    # the chunk's training and its evaluation as two programs.
+    v_start, _ = train.compiled_seed_functions(trainer)
     train_chunk, evaluate = train.compiled_chunk_parts(trainer)
     before = dict(train.TRACE_COUNTS)
-    rs, ms = v_init(keys), []
+    rs, ms = v_start(keys), []
+    started = jax.device_get(rs)
+    rs, prefill_metrics, _ = train_chunk(rs, train.prefill_flag(trainer, True))
+    prefilled = jax.device_get(rs)
     for _ in range(TINY.num_chunks):
-        rs, m, k_eval = train_chunk(rs)
+        rs, m, k_eval = train_chunk(rs, train.prefill_flag(trainer, False))
         m.update(evaluate(rs.sac, k_eval))
         ms.append(m)
     parts = jax.device_get((rs, jax.tree.map(lambda *x: np.stack(x, axis=1), *ms)))
     part_traces = {k: train.TRACE_COUNTS[k] - before.get(k, 0) for k in ("run_chunk", "evaluate")}
     return dict(singles=singles, again=again, vmapped=vmapped, traces=traces, parts=parts,
-                part_traces=part_traces)
+                part_traces=part_traces, started=started, prefilled=prefilled,
+                prefill_metrics=jax.device_get(prefill_metrics),
+                inits=[jax.device_get(init(k)) for k in keys])
 
 
 def test_config_sizes_are_consistent():
@@ -94,6 +100,23 @@ def test_chunk_in_two_programs_equals_the_chunk(runs):
     jax.tree.map(close, rs_p.sac.policy_params, rs_v.sac.policy_params)
     for k in m_v:
         np.testing.assert_allclose(m_p[k], m_v[k], rtol=1e-3, atol=1e-3, err_msg=k)
+
+
+def test_prefill_in_the_chunk_program_equals_init(runs):
+    # The CLI prefills with the chunk's own program (its prefill flag True) from `start`'s
+    # state; `init` prefills in a program of its own. Same buffer, envs, networks and key.
+    started, prefilled = runs["started"], runs["prefilled"]
+    assert np.all(started.env_steps == 0) and np.all(started.buffer.size == 0)
+    n = TINY.prefill_iterations * TINY.steps_per_iteration
+    assert np.all(prefilled.env_steps == n) and np.all(prefilled.buffer.size == n)
+    assert np.all(runs["prefill_metrics"]["sac/critic_loss"] == 0)  # no update ran
+    for i, init in enumerate(runs["inits"]):
+        mine = jax.tree.map(lambda x: x[i], prefilled)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                     mine, init)
+    # The prefill leaves the networks as `start` made them.
+    jax.tree.map(np.testing.assert_array_equal, started.sac.policy_params,
+                 prefilled.sac.policy_params)
 
 
 def test_metrics_are_finite_and_counted(runs):
