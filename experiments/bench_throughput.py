@@ -31,8 +31,10 @@ rewritten after each section so that a run cut short keeps what it finished:
    (`brax.training.agents.sac.train.train`) against ours (`srlar_jax.train`), for --sac-steps
    env steps each: time to the first training step, steady env steps/s and the final eval
    return. Ours starts as the CLI does, its chunk program compiling in a thread beside init
-   and the prefill (`compile_beside_init`; result files without it compiled after init). Our
-   trainer can also be timed with several vmapped seeds (--seeds 1 2).
+   (`compile_beside_init`; result files without it compiled after init), then running the
+   prefill as its first call (`prefill_seconds`; result files without it, before session 41,
+   ran the prefill in init's program). Our trainer can also be timed with several vmapped
+   seeds (--seeds 1 2).
 3. Peak device memory (`memory_stats()`, where the backend reports it; None on a CPU). The peak
    is process-wide and only grows, so the snapshot after each section bounds everything run
    up to that point. Per trainer row, the memory its chunk program holds while it runs

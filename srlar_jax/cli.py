@@ -84,7 +84,9 @@ class Args:
     programs take longer to compile than the one); on an H200 the first step came no sooner
     (SRL-AR retraining on the Ant: 54.0 s against 53.1 s), because the training program alone
     compiled about as slowly beside init as the whole chunk
-    (experiments/results/2026-12-20-h200-trace/README.md)."""
+    (experiments/results/2026-12-20-h200-trace/README.md). Both were measured while init
+    still compiled the prefill's physics beside it (until session 41); init now compiles in
+    seconds, and the split has not been timed on a GPU since."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
@@ -308,8 +310,8 @@ class _BackgroundCompile:
     """`fn.lower(*abstract_args).compile()` for each (fn, abstract_args) of `programs`, one
     after another in a daemon thread (XLA compiles without the GIL); `result(i)` waits for
     the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
-    not one per program: beside init's compile and the prefill, a third concurrent compile
-    slowed the first training step on a 2-core CPU (session 12). A daemon thread, so a run
+    not one per program: beside init's compile and the prefill (then in init's program), a
+    third concurrent compile slowed the first training step on a 2-core CPU (session 12). A daemon thread, so a run
     refused meanwhile (a bad checkpoint) exits at once instead of after the compile.
     `compiler_options`: XLA options of these programs alone (`Lowered.compile`'s argument,
     e.g. {"xla_gpu_enable_command_buffer": "..."}), None for the defaults."""
