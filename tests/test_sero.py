@@ -137,6 +137,15 @@ def test_training_phase_records_the_variance_map_and_retraining_needs_it():
     prefilled = jax.device_get(jax.jit(train.make_trainer(cfg).init)(jax.random.PRNGKey(0)))
     np.testing.assert_array_equal(prefilled.sero.variance_max,
                                   np.full(16, sero.VARIANCE_MAX_INIT, np.float32))
+    # So does the CLI's prefill, the chunk program's first call (its traced flag on); the
+    # next call, a training chunk, records m_j.
+    trainer = train.make_trainer(cfg)
+    start, chunk = train.compiled_seed_functions(trainer)
+    rs, _ = chunk(start(train.seed_keys(cfg)), train.prefill_flag(trainer, True))
+    np.testing.assert_array_equal(np.asarray(rs.sero.variance_max)[0],
+                                  np.full(16, sero.VARIANCE_MAX_INIT, np.float32))
+    rs, _ = chunk(rs, train.prefill_flag(trainer, False))
+    assert np.any(np.asarray(rs.sero.variance_max) != sero.VARIANCE_MAX_INIT)
     rs, m = jax.device_get(jax.jit(train.make_train(cfg))(jax.random.PRNGKey(0)))
     vm = np.asarray(rs.sero.variance_max)
     assert vm.shape == (16,) and np.all(np.isfinite(vm))
