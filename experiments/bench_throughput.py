@@ -430,14 +430,14 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     rs = jax.block_until_ready(start(keys))
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
+    step, chunks = cli._ChunkStep(chunk, compiling, split, trainer), []
     t_ready = time.perf_counter()
-    rs = jax.block_until_ready(chunk(rs, train_lib.prefill_flag(trainer, True))[0])
+    rs = step.prefill(rs)
     t3 = time.perf_counter()
     program_bytes = program_memory_bytes(chunk)
     log(f"  ours ({num_seeds} seed(s)): build {t1 - t0:.1f}s, init {t2 - t1:.1f}s, "
         f"compile {t_compile:.1f}s (beside init), prefill {t3 - t_ready:.1f}s; first training "
         f"step at {t3 - t0:.1f}s")
-    step, chunks = cli._ChunkStep(chunk, compiling, split, train_lib.prefill_flag(trainer, False)), []
     for c in range(cfg.num_chunks):
         tc = time.perf_counter()
         rs, m = step(rs)

@@ -311,8 +311,9 @@ class _BackgroundCompile:
     after another in a daemon thread (XLA compiles without the GIL); `result(i)` waits for
     the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
     not one per program: beside init's compile and the prefill (then in init's program), a
-    third concurrent compile slowed the first training step on a 2-core CPU (session 12). A daemon thread, so a run
-    refused meanwhile (a bad checkpoint) exits at once instead of after the compile.
+    third concurrent compile slowed the first training step on a 2-core CPU (session 12). A
+    daemon thread, so a run refused meanwhile (a bad checkpoint) exits at once instead of
+    after the compile.
     `compiler_options`: XLA options of these programs alone (`Lowered.compile`'s argument,
     e.g. {"xla_gpu_enable_command_buffer": "..."}), None for the defaults."""
 
@@ -342,20 +343,29 @@ class _BackgroundCompile:
 
 class _ChunkStep:
     """One chunk of a run as the training loop calls it, `step(rs) -> (rs, metrics)`, with the
-    chunk's compiled program (its prefill argument False). With `split` (--split-evaluation) that program returns the
-    evaluation's key beside them, and the evaluation runs as a program of its own:
-    `compiling`'s second, compiled beside the first chunk and waited for only when the first
-    evaluation is due; `evaluate_compile_seconds` then says how long its compile took."""
+    chunk's compiled program (its prefill argument False); `step.prefill(rs)` is the run's
+    prefill, that program's call with the flag True, on `start`'s state. With `split`
+    (--split-evaluation) that program returns the evaluation's key beside them, and the
+    evaluation runs as a program of its own: `compiling`'s second, compiled beside the first
+    chunk and waited for only when the first evaluation is due; `evaluate_compile_seconds`
+    then says how long its compile took."""
 
-    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool, train_flag):
+    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool, trainer):
+        from srlar_jax import train as train_lib  # as in _main: --help stays fast
+
         self.chunk, self._compiling, self.split = chunk, compiling, split
-        self._flag = train_flag  # the chunk program's prefill argument: False
+        self._prefill = train_lib.prefill_flag(trainer, True)
+        self._train = train_lib.prefill_flag(trainer, False)
         self._evaluate, self.evaluate_compile_seconds = None, None
+
+    def prefill(self, rs):
+        """The run's prefill, waited for: the state it leaves."""
+        return jax.block_until_ready(self.chunk(rs, self._prefill)[0])
 
     def __call__(self, rs):
         if not self.split:
-            return self.chunk(rs, self._flag)
-        rs, m, k_eval = self.chunk(rs, self._flag)
+            return self.chunk(rs, self._train)
+        rs, m, k_eval = self.chunk(rs, self._train)
         if self._evaluate is None:
             self._evaluate, self.evaluate_compile_seconds = self._compiling.result(1)
         m.update(self._evaluate(rs.sac, k_eval))
@@ -490,14 +500,14 @@ def _main(argv=None) -> int:
         start_chunk = 0
     t_init = time.time() - t0
     chunk, t_compile = compiling.result()
-    step = _ChunkStep(chunk, compiling, args.split_evaluation,
-                      train_lib.prefill_flag(trainer, False))
+    step = _ChunkStep(chunk, compiling, args.split_evaluation, trainer)
     parallel.barrier("chunk compiled")
     prefill_note = ""
     if not done:
         t = time.time()
-        rs = jax.block_until_ready(chunk(rs, train_lib.prefill_flag(trainer, True))[0])
-        prefill_note = (f", prefill {time.time() - t:.1f}s ({_fmt_steps(cfg.prefill_iterations * cfg.steps_per_iteration)} "
+        rs = step.prefill(rs)
+        n_prefill = cfg.prefill_iterations * cfg.steps_per_iteration
+        prefill_note = (f", prefill {time.time() - t:.1f}s ({_fmt_steps(n_prefill)} "
                         "random-action env steps per seed)")
     t_first = time.time() - t0
     print(f"  init {t_init:.1f}s, compile {t_compile:.1f}s (beside init){prefill_note}; "

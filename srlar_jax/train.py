@@ -302,9 +302,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         """Deterministic-policy episodes from fresh resets; recovery figures included."""
         n = config.num_eval_envs
         state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
-        zero = jnp.zeros(n)
-        init = dict(alive=jnp.ones(n, bool), ret=zero, true_ret=zero, length=zero, vel=zero,
-                    returned=state.info["returned"] > 0, steps_to_return=zero)
+        init = evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
 
         def one(carry, k):
             state, acc = carry
@@ -329,6 +327,12 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
         (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
         return evaluation_summary(acc)
+
+    def evaluation_sums(alive, returned) -> dict:
+        """`evaluate`'s per-episode sums before its first step (all zero but these two)."""
+        zero = jnp.zeros(config.num_eval_envs)
+        return dict(alive=alive, ret=zero, true_ret=zero, length=zero, vel=zero,
+                    returned=returned, steps_to_return=zero)
 
     def evaluation_summary(acc: dict) -> dict:
         """`evaluate`'s metrics from its per-episode sums."""
@@ -463,10 +467,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         if prefill is False:
             metrics.update(evaluate_chunk(rs.sac, k_eval))
             return rs, metrics
-        n = config.num_eval_envs
-        f, b = jnp.zeros(n), jnp.zeros(n, bool)
-        skip = evaluation_summary(dict(alive=b, ret=f, true_ret=f, length=f, vel=f, returned=b,
-                                       steps_to_return=f))
+        no = jnp.zeros(config.num_eval_envs, bool)
+        skip = evaluation_summary(evaluation_sums(no, no))
         skip["nonfinite/eval_return"] = jnp.zeros(())
         metrics.update(skip if prefill is True else jax.lax.cond(
             prefill, lambda: skip, lambda: evaluate_chunk(rs.sac, k_eval)))
@@ -574,7 +576,12 @@ def prefill_flag(trainer: Trainer, prefill: bool) -> jax.Array:
     x = np.asarray(prefill, bool)
     if trainer.mesh is None:
         return jnp.asarray(x)
-    return parallel.global_array(x, NamedSharding(trainer.mesh, PartitionSpec()))
+    return parallel.global_array(x, _flag_sharding(trainer))
+
+
+def _flag_sharding(trainer: Trainer) -> NamedSharding | None:
+    """`prefill_flag`'s layout: replicated over the trainer's mesh; None without one."""
+    return None if trainer.mesh is None else NamedSharding(trainer.mesh, PartitionSpec())
 
 
 def abstract_flag() -> jax.ShapeDtypeStruct:
@@ -594,10 +601,9 @@ def compiled_seed_functions(trainer: Trainer, layout=None):
     rows over "data") and stays so from chunk to chunk. `layout`: `seed_layout(trainer)`, if
     already at hand."""
     keys, state = layout or seed_layout(trainer)
-    flag = None if trainer.mesh is None else NamedSharding(trainer.mesh, PartitionSpec())
     return (_jit_over_seeds(trainer, trainer.start, keys, state),
-            _jit_over_seeds(trainer, trainer.run_chunk, (state, flag), (state, keys), donate=0,
-                            in_axes=(0, None)))
+            _jit_over_seeds(trainer, trainer.run_chunk, (state, _flag_sharding(trainer)),
+                            (state, keys), donate=0, in_axes=(0, None)))
 
 
 def compiled_chunk_parts(trainer: Trainer, layout=None):
@@ -607,9 +613,8 @@ def compiled_chunk_parts(trainer: Trainer, layout=None):
     chunk does, in two programs: the evaluation's (a second MJX rollout, about a third of the
     chunk's compile) can compile while training runs."""
     keys, state = layout or seed_layout(trainer)
-    flag = None if trainer.mesh is None else NamedSharding(trainer.mesh, PartitionSpec())
-    return (_jit_over_seeds(trainer, trainer.train_chunk, (state, flag), (state, keys, keys),
-                            donate=0, in_axes=(0, None)),
+    return (_jit_over_seeds(trainer, trainer.train_chunk, (state, _flag_sharding(trainer)),
+                            (state, keys, keys), donate=0, in_axes=(0, None)),
             _jit_over_seeds(trainer, trainer.evaluate_chunk,
                             (None if state is None else state.sac, keys), keys))
 
