@@ -4,25 +4,25 @@
     python experiments/bench_compile.py --env hopper --size demo --variants train_sac \
         --out /tmp/compile.json                                             # CPU smoke test
 
-By default the CLI compiles two programs per run (`train.compiled_seed_functions`): init
-(`Trainer.start`: networks, the anchor set, an empty buffer; no physics) and the chunk
-(`Trainer.run_chunk`: the chunk's iterations and its evaluation), the chunk in a thread beside
-init. The chunk program's first call is the random-action prefill (its `prefill` argument
-True), so the first training step comes after the longer of init's compile and run and the
-chunk's compile, then the prefill. (Until session 41 init held the prefill, a second
-compile of the physics step beside the chunk's.) With `--split-evaluation` the chunk is two
-programs (`train.compiled_chunk_parts`: the iterations, then the evaluation), compiled one
-after the other in that thread: the first step waits only on the training part's compile,
-and the evaluation's need only end before the first chunk does. This script lowers and
+The CLI compiles init (`Trainer.start`: networks, the anchor set, an empty buffer; no
+physics) and, in a thread beside it, the chunk. The chunk program's first call is the
+random-action prefill (its `prefill` argument True), so the first training step comes after
+the longer of init's compile and run and the chunk's compile, then the prefill. (Until session
+41 init held the prefill, a second compile of the physics step beside the chunk's.) By default
+(since session 42) the chunk is two programs (`train.compiled_chunk_parts`: the iterations,
+then the evaluation), compiled one after the other in that thread: the first step waits only
+on the training part's compile, and the evaluation's need only end before the first chunk
+does. With `--no-split-evaluation` the chunk is one program (`train.compiled_seed_functions`:
+`Trainer.run_chunk`, the chunk's iterations and its evaluation). This script lowers and
 compiles, one after another in one process, for each variant (the training phase's plain
 SAC; retraining with srlar, from the shipped pi_pre as the CLI loads it), with the seeds axis
 vmapped as the CLI does:
 
 - init: `vmap(trainer.start)`;
 - chunk: `vmap(trainer.run_chunk)` with its prefill flag, its state donated: the one-program
-  chunk (the default);
+  chunk (`--no-split-evaluation`);
 - train_chunk: `vmap(trainer.train_chunk)` with its flag, its state donated: the split's
-  training part;
+  training part (the default);
 - evaluate: `vmap(trainer.evaluate_chunk)`: the split's evaluation part;
 - init_prefill (only when named in --programs): `vmap(trainer.init)`, init with the prefill
   in its own program, as the CLI compiled it until session 41.

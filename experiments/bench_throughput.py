@@ -632,12 +632,12 @@ def parse_args(argv=None):
                    help="XLA options of our programs alone, as JSON objects: each of our runs "
                         "is timed once with each (Brax's trainer keeps the defaults), e.g. "
                         "'{}' '{\"xla_gpu_enable_command_buffer\": \"FUSION,CUBLAS,WHILE\"}'.")
-    g.add_argument("--evaluation-programs", nargs="+", default=["joined"],
+    g.add_argument("--evaluation-programs", nargs="+", default=["split"],
                    choices=["joined", "split"],
                    help="How our runs compile a chunk's evaluation, each of our runs timed once "
-                        "with each: joined, in the chunk's program (the CLI's default); split, "
-                        "a program of its own compiled beside the first chunk (the CLI's "
-                        "--split-evaluation).")
+                        "with each: split, a program of its own compiled beside the first "
+                        "chunk (the CLI's default); joined, in the chunk's program (the CLI's "
+                        "--no-split-evaluation).")
     g.add_argument("--skip-brax-sac", action="store_true", help="Do not run Brax's trainer.")
     g.add_argument("--skip-our-sac", action="store_true", help="Do not run our trainer.")
     args = p.parse_args(argv)

@@ -77,16 +77,16 @@ class Args:
     """JAX's persistent compilation cache: a rerun of the same config on the same machine loads
     its compiled programs from here instead of compiling them again. "none" turns it off.
     Defaults to $JAX_COMPILATION_CACHE_DIR where that is set."""
-    split_evaluation: bool = False
+    split_evaluation: bool = True
     """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
-    after the training program, beside the first chunk. Off by default: on a 2-core CPU it
-    brought the first step 5-12 s earlier but the end of the last chunk 8-13 s later (the two
-    programs take longer to compile than the one); on an H200 the first step came no sooner
-    (SRL-AR retraining on the Ant: 54.0 s against 53.1 s), because the training program alone
-    compiled about as slowly beside init as the whole chunk
-    (experiments/results/2026-12-20-h200-trace/README.md). Both were measured while init
-    still compiled the prefill's physics beside it (until session 41); init now compiles in
-    seconds, and the split has not been timed on a GPU since."""
+    after the training program, beside the prefill and the first chunk: the first training
+    step then waits only on the training program's compile. On by default since session 42:
+    on a 2-core CPU (Ant demo, cache off, three alternating pairs) it brought the first step
+    from 52.5-59.3 s to 28.5-37.3 s and the whole run from 71-86 s to 54-79 s
+    (experiments/results/2026-12-20-cpu-split-evaluation/). Not timed on a GPU with the
+    prefill in the chunk program; before that (init compiling the prefill's physics beside
+    it) an H200 showed the same steady rate both ways and no earlier first step.
+    --no-split-evaluation compiles the chunk and its evaluation as one program."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it

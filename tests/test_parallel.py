@@ -119,13 +119,17 @@ def test_cli_runs_on_4_devices_and_resumes_on_2(tmp_path):
     r = _cli(*TINY, "--devices", "8", "--num-eval-envs", "8", "--run-dir", str(run))
     assert r.returncode == 2 and "devices=8 but JAX sees 4" in r.stderr and not run.exists()
     # Stopped by the time limit after its first chunk, on 4 devices...
-    r = _cli(*TINY, "--devices", "4", "--time-limit", "1", "--run-dir", str(run))
+    # (The chunk and its evaluation as one program here; the resume below compiles them apart,
+    # the default: both of the CLI's ways through the mesh.)
+    r = _cli(*TINY, "--devices", "4", "--no-split-evaluation", "--time-limit", "1",
+             "--run-dir", str(run))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by_time_limit"] and summary["chunks_completed"] == 1
     # ...then finished on 2: the buffer is re-laid out, config.json records the new layout.
-    # With the chunk's evaluation compiled apart: its programs laid out over the mesh too.
-    r = _cli(*TINY, "--devices", "2", "--split-evaluation", "--resume", str(run))
+    # With the chunk's evaluation compiled apart (the default): its programs laid out over the
+    # mesh too.
+    r = _cli(*TINY, "--devices", "2", "--resume", str(run))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "re-laid out from 4 to 2" in r.stdout
     summary = json.loads((run / "summary.json").read_text())

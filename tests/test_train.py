@@ -346,9 +346,9 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
 
     # The same run, killed with SIGKILL at random moments after its first rows appear (in a
     # chunk, in a checkpoint write, ...) and resumed each time until it completes. (Its
-    # programs are the unbroken run's, from the compilation cache. The chunk's evaluation
-    # compiled apart gives the same figures: test_chunk_in_two_programs_equals_the_chunk, and
-    # test_parallel resumes the CLI with --split-evaluation.)
+    # programs are the unbroken run's, from the compilation cache. The chunk and its evaluation
+    # as one program give the same figures: test_chunk_in_two_programs_equals_the_chunk, and
+    # test_parallel runs the CLI with --no-split-evaluation.)
     run, rng = tmp_path / "killed", random.Random(0)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     args = [*RESUME_RUN, "--run-dir", str(run)]
