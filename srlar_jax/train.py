@@ -52,6 +52,14 @@ class EpisodeStats:
         return cls(z, z, z)
 
 
+def finished_sums(ep: EpisodeStats, done: jax.Array, returned: jax.Array) -> dict:
+    """Sums over the envs whose episode ended (`done`) of their episode's figures: the count,
+    the returns, the length and whether the agent had returned to the normal env."""
+    return {"episodes": done.sum(), "return": jnp.sum(ep.ret * done),
+            "true_return": jnp.sum(ep.true_ret * done), "length": jnp.sum(ep.length * done),
+            "returned": jnp.sum(returned * done)}
+
+
 @struct.dataclass
 class RunState:
     """Everything one seed's run carries between chunks."""
@@ -166,10 +174,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         ep = EpisodeStats(episodes.ret + nstate.reward,
                           episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
         done = nstate.done > 0
-        finished = {"episodes": done.sum(), "return": jnp.sum(ep.ret * done),
-                    "true_return": jnp.sum(ep.true_ret * done),
-                    "length": jnp.sum(ep.length * done),
-                    "returned": jnp.sum(nstate.info["returned"] * done)}
+        finished = finished_sums(ep, done, nstate.info["returned"])
         nstate = shard_data(envs.reset_where_done(done, start, nstate))
         ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
         return nstate, ep, tr, finished
@@ -407,9 +412,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         # The update's metrics, by shape alone (no physics traced): zeros in a prefill.
         no_updates = zeros(jax.eval_shape(
             lambda: updates(rs.sac, rs.retrain, sample(rs.buffer, key), key)[1]))
-        finished = {"episodes": jnp.zeros((), jnp.int32), "return": jnp.zeros(()),
-                    "true_return": jnp.zeros(()), "length": jnp.zeros(()),
-                    "returned": jnp.zeros(())}
+        # Zeros of the finished episodes' sums, of their dtypes: no env has finished.
+        finished = finished_sums(EpisodeStats.zeros(n_envs), jnp.zeros(n_envs, bool),
+                                 rs.env_state.info["returned"])
         carry = (rs, start, jnp.zeros((n_envs, env.action_size)), (no_updates, finished))
         trips = {True: n_pre, False: ipc}[prefill] if isinstance(prefill, bool) else (
             jnp.where(prefill, n_pre, ipc))
