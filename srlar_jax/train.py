@@ -578,10 +578,8 @@ def prefill_flag(trainer: Trainer, prefill: bool) -> jax.Array:
     """The `prefill` argument of the programs of `compiled_seed_functions` and
     `compiled_chunk_parts`: True for the run's prefill (once, on `start`'s state), False for
     every chunk after it. One flag for all seeds; replicated over the trainer's mesh."""
-    x = np.asarray(prefill, bool)
-    if trainer.mesh is None:
-        return jnp.asarray(x)
-    return parallel.global_array(x, _flag_sharding(trainer))
+    x, sharding = np.asarray(prefill, bool), _flag_sharding(trainer)
+    return jnp.asarray(x) if sharding is None else parallel.global_array(x, sharding)
 
 
 def _flag_sharding(trainer: Trainer) -> NamedSharding | None:
