@@ -45,6 +45,10 @@ class Args:
     config: Annotated[Config, tyro.conf.arg(name="")]
     size: Literal["auto"] | config_lib.Size = "auto"
     """Preset size: full (GPU), demo (a CPU run of minutes) or auto (full iff a GPU/TPU is found)."""
+    protocol: config_lib.Protocol = "paper"
+    """Preset protocol: paper (SeRO's scripts: 1 update of batch 256 per env step, 1M env steps,
+    SeRO's model, no normaliser; the demo size shortens it) or fast (many envs, few updates per
+    env step, the brax model)."""
     run_dir: Optional[str] = None
     """Where the run is written; default runs/<env>-<phase>-<time>."""
     overwrite: bool = False
@@ -102,6 +106,8 @@ def _pre_parse(argv):
     p.add_argument("--env", default="ant")
     p.add_argument("--phase", default="recover")
     p.add_argument("--size", default="auto")
+    p.add_argument("--protocol", default="paper")
+    p.add_argument("--retrain.method", dest="method", default="srlar")
     p.add_argument("--coordinator", default=None)
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
@@ -251,7 +257,7 @@ def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> in
     pretrained directory `path`; returns the number of pairs."""
     from srlar_jax import retrain, sac as sac_lib
 
-    env = envs.make(cfg.env, "train", cfg.episode_length)
+    env = cfg.make_env("train")
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg.sac)
     state = sac.init(jax.random.PRNGKey(0)).replace(**networks)
     anchors = jax.jit(retrain.make_anchor_collector(cfg, env, sac))(state, key)
@@ -260,7 +266,7 @@ def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> in
 
 
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
-    env = envs.make(cfg.env, cfg.phase, cfg.episode_length)
+    env = cfg.make_env()
     obs_size = env.observation_size
     sero = cfg.retrain.method == "sero"
     path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method) if source == "shipped"
@@ -295,9 +301,14 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
         raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
     if pre.size not in ("auto", *config_lib.SIZES):
         raise UsageError(f"--size must be auto, full or demo, got {pre.size!r}")
+    if pre.protocol not in config_lib.PROTOCOLS:
+        raise UsageError(f"--protocol must be one of {', '.join(config_lib.PROTOCOLS)}, got "
+                         f"{pre.protocol!r}")
     size = config_lib.detect_size() if pre.size == "auto" else pre.size
     try:
-        default = Args(config=config_lib.preset(pre.env, size, phase=pre.phase), size=pre.size)
+        default = Args(config=config_lib.preset(pre.env, size, phase=pre.phase,
+                                                protocol=pre.protocol, method=pre.method),
+                       size=pre.size, protocol=pre.protocol)
         args = tyro.cli(Args, default=default, args=argv)
     except ConfigError as e:
         raise UsageError(str(e)) from None
@@ -448,13 +459,14 @@ def _main(argv=None) -> int:
         if main_process:
             _prepare_run_dir(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
-            "config": dataclasses.asdict(cfg), "size": size_note, "command": command,
+            "config": dataclasses.asdict(cfg), "size": size_note, "protocol": args.protocol,
+            "command": command,
             "init_from": args.init_from, "git_revision": revision,
             "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
           + (f" / method {cfg.retrain.method}"
              if cfg.phase == "recover" or cfg.retrain.method == "sero" else "")
-          + f" / size {size_note}", flush=True)
+          + f" / model {cfg.model} / protocol {args.protocol} / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
           f"steps per seed in {cfg.num_chunks} chunks; run dir {run_dir}", flush=True)
@@ -638,7 +650,8 @@ def _main(argv=None) -> int:
                   "sero_variance_from": checkpoint.SERO_VARIANCE_FROM}
                  if final_sero is not None else {})
     export_pretrained(run_dir / "pretrained", final_sac, best, {
-        "env": cfg.env, "phase": cfg.phase, "seed_index": best, "command": command,
+        "env": cfg.env, "model": cfg.model, "phase": cfg.phase, "seed_index": best,
+        "command": command,
         "device_kind": devices[0].device_kind, "git_revision": revision,
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},

@@ -1,8 +1,10 @@
 """Run configuration: one frozen dataclass, validated when built, with presets per env.
 
-`preset(env, size)` gives the defaults for a task at a size: ``"full"`` for a GPU run,
-``"demo"`` for a small run on a CPU that ends in minutes. ``"auto"`` picks ``"full"`` when JAX
-sees a GPU or TPU and ``"demo"`` otherwise. The CLI (`python -m srlar_jax.train`) reads the
+`preset(env, size, phase, protocol)` gives the defaults for a task at a size: ``"full"`` for a
+GPU run, ``"demo"`` for a small run on a CPU that ends in minutes (``"auto"`` picks ``"full"``
+when JAX sees a GPU or TPU and ``"demo"`` otherwise), under a protocol: ``"paper"`` (the
+default) runs SeRO's scripts' settings on SeRO's models, ``"fast"`` many envs with few updates
+per env step on the brax models. The CLI (`python -m srlar_jax.train`) reads the
 preset and then lets every field be overridden (tyro; `--help` lists them all).
 """
 
@@ -20,6 +22,8 @@ from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
 SIZES = typing.get_args(Size)
+Protocol = Literal["paper", "fast"]
+PROTOCOLS = typing.get_args(Protocol)
 Method = Literal["srlar", "aux_only", "kl_only", "sero", "sac"]
 METHODS = typing.get_args(Method)
 
@@ -47,8 +51,6 @@ class SeroConfig:
     """Dropout after each hidden layer of the actor, when acting and updating."""
     num_passes: int = 30
     """Stochastic passes of the actor trunk behind u(s)."""
-    load_critic: bool = False
-    """SeRO retrains with a fresh critic (and temperature); True loads pi_pre's critic too."""
 
 
 # c_aux, c_consol per task, from the official scripts (c_env = 1 everywhere).
@@ -106,11 +108,12 @@ class RetrainConfig:
     updates are about 80,000 env steps after the prefill. Run 8 (kl_only, KL from update
     30,000, one seed): 57% and 80% of training episodes returned before the KL came on, 0-9%
     after; the turn-over was learnt first and then lost."""
-    reset_temperature: bool = False
-    """Start retraining at alpha = sac.init_alpha instead of pi_pre's learnt temperature (the
-    paper does not say; SeRO always resets it). The shipped Ant pi_pre's alpha is about 0.05
-    and its flipped-state actions are saturated, so without a reset it hardly explores where
-    it has to (experiments/results/2026-12-13-retrain/ant-flip-probe.md)."""
+    load_critic: bool = False
+    """Load pi_pre's critic (and target critic) too; False starts the critic fresh, as SeRO's
+    retraining does (the paper protocol). The actor is always pi_pre's."""
+    reset_temperature: bool = True
+    """Start at alpha = sac.init_alpha (SeRO's retraining: alpha 1) instead of pi_pre's learnt
+    temperature."""
     freeze_normalizer: bool = True
     """Keep pi_pre's observation normaliser fixed while retraining (every method). pi_pre's
     networks were trained on its statistics, and the KL's reference pi_pre sees them; updating
@@ -213,6 +216,9 @@ class Config:
 
     env: str = "ant"
     """Task: one of ant, halfcheetah, hopper, walker2d."""
+    model: str = "sero"
+    """The task's model: sero (SeRO's files and resets, the paper's setting) or brax (ours:
+    Brax's files, Euler, fewer solver iterations; faster)."""
     phase: envs.Phase = "train"
     """train: the normal task, episodes end on leaving the training distribution.
     recover: spawn out of distribution, reward 0 while OOD."""
@@ -261,6 +267,10 @@ class Config:
 
     def __post_init__(self):
         validate(self)
+
+    def make_env(self, phase: str | None = None) -> envs.RecoveryEnv:
+        """The run's env in `phase` (default: the run's phase) on its model."""
+        return envs.make(self.env, phase or self.phase, self.episode_length, self.model)
 
     # --- derived sizes (no second source of truth) ---
     @property
@@ -352,6 +362,8 @@ def validate(c: Config) -> None:
     _require(c.env in envs.known_envs(), "env",
              f"unknown env {c.env!r}; known envs: {', '.join(envs.known_envs())}")
     _require(c.phase in envs.PHASES, "phase", f"must be one of {', '.join(envs.PHASES)}, got {c.phase!r}")
+    _require(c.model in envs.models(c.env), "model",
+             f"env {c.env!r} has no model {c.model!r}; its models: {', '.join(envs.models(c.env))}")
     _require_ints(c, ("num_envs", "num_seeds", "total_env_steps", "episode_length",
                       "unroll_length", "grad_updates_per_iteration", "batch_size", "buffer_size",
                       "num_evals", "num_eval_envs"))
@@ -464,26 +476,62 @@ _RECOVER_DEMO = dict(num_envs=8, total_env_steps=6_000, min_replay_size=512, bat
 _DEMO_SAC = dict(policy_hidden=(64, 64), critic_hidden=(64, 64))
 
 
+# The paper's protocol, as SeRO's scripts run it (papers/sero-baseline-facts.md): per seed and
+# phase 1M env steps, one gradient update of batch 256 per env step (16 envs stepped together,
+# 16 updates an iteration), a 1M buffer, 10k uniform random warm-up steps without action hold,
+# alpha lr 3e-5, no observation normaliser; retraining loads pi_pre's actor only, with a fresh
+# critic and alpha 1 (RetrainConfig's defaults).
+_PAPER = dict(num_envs=16, unroll_length=1, grad_updates_per_iteration=16, batch_size=256,
+              buffer_size=1_000_000, min_replay_size=10_000, prefill_action_repeat=1,
+              total_env_steps=1_000_000, num_evals=20, num_eval_envs=16)
+_PAPER_SAC = dict(alpha_learning_rate=3e-5, normalize_observations=False)
+# The paper protocol shortened for a CPU: its update rate and warm-up rule, fewer steps.
+_PAPER_DEMO = dict(num_envs=8, unroll_length=1, grad_updates_per_iteration=8, batch_size=256,
+                   buffer_size=20_000, min_replay_size=1024, prefill_action_repeat=1,
+                   total_env_steps=8_000, num_evals=4, num_eval_envs=4, episode_length=200,
+                   retrain=RetrainConfig(anchor_envs=8, anchor_steps=64, encoder_hidden=(64, 64)))
+
+
 def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str = "train",
-           **overrides) -> Config:
-    """The preset config of `env` at `size`, with `overrides` applied (SAC fields under sac=)."""
-    if env not in envs.TASKS:
-        raise ConfigError("env", f"unknown env {env!r}; known envs: {', '.join(envs.TASKS)}")
+           protocol: str = "paper", method: str = "srlar", **overrides) -> Config:
+    """The preset config of `env` at `size` under `protocol` ("paper": SeRO's scripts' rates,
+    on SeRO's model where the task has one; "fast": many envs and few updates per env step,
+    on the brax model), for `method`, with `overrides` applied (SAC fields under sac=)."""
+    if env not in envs.known_envs():
+        raise ConfigError("env", f"unknown env {env!r}; known envs: {', '.join(envs.known_envs())}")
     if size == "auto":
         size = detect_size()
     if size not in SIZES:
         raise ConfigError("size", f"must be auto, full or demo, got {size!r}")
-    fields = dict(_FULL[env]) if size == "full" else dict(_DEMO)
+    if protocol not in PROTOCOLS:
+        raise ConfigError("protocol", f"must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    if method not in METHODS:
+        raise ConfigError("retrain.method", f"must be one of {', '.join(METHODS)}, got {method!r}")
+    if env not in _FULL:
+        raise ConfigError("env", f"no preset for registered env {env!r}: build its Config "
+                          "directly")
     # Retraining loads pi_pre, so the networks keep the widths of the shipped policies.
     sac_fields = {} if size == "full" or phase == "recover" else dict(_DEMO_SAC)
-    if phase == "recover":
-        fields.update(_RECOVER_FULL if size == "full" else _RECOVER_DEMO)
-    elif size == "full":
-        fields.update(_TRAIN_FULL.get(env, {}))
+    retrain_fields = {}
+    if protocol == "paper":
+        fields = dict(_PAPER if size == "full" else _PAPER_DEMO)
+        sac_fields.update(_PAPER_SAC)
+        model = envs.default_model(env)
+    else:
+        fields = dict(_FULL[env]) if size == "full" else dict(_DEMO)
+        if phase == "recover":
+            fields.update(_RECOVER_FULL if size == "full" else _RECOVER_DEMO)
+        elif size == "full":
+            fields.update(_TRAIN_FULL.get(env, {}))
+        model = "brax"
+        if method != "sero":  # pi_pre's critic and temperature, as SeRO's own retraining does not
+            retrain_fields = dict(load_critic=True, reset_temperature=False)
     aux, consol = SERO_COEFS[env]
     retrain = fields.get("retrain", RetrainConfig())
-    fields["retrain"] = dataclasses.replace(retrain, sero=dataclasses.replace(
-        retrain.sero, aux_coef=aux, consol_coef=consol))
+    fields["retrain"] = dataclasses.replace(retrain, method=method, **retrain_fields,
+                                            sero=dataclasses.replace(
+                                                retrain.sero, aux_coef=aux, consol_coef=consol))
+    fields["model"] = model
     sac = overrides.pop("sac", None)
     fields.update(overrides)
     return Config(env=env, phase=phase, sac=sac or SACConfig(**sac_fields), **fields)

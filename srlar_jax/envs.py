@@ -1,6 +1,7 @@
 """Recovery environments: Brax/MJX locomotion tasks with a training distribution.
 
-`make(name, phase)` builds one of `TASKS` in one of two phases (DESIGN.md, "Environments"):
+`make(name, phase, model=...)` builds one of `TASKS` in one of two phases (DESIGN.md,
+"Environments") on one of its models:
 
 - ``phase="train"``: the normal task; the episode terminates as soon as the agent leaves the
   training distribution (`is_ood`), e.g. when the Ant flips over.
@@ -9,9 +10,11 @@
   ``state.metrics["true_reward"]``; an OOD state ends the episode only once the agent has
   returned to the training distribution earlier in that episode.
 
-Both phases use the project's own model files (``srlar_jax/assets``), derived from Brax's with
-every body geom colliding with the floor, so a flipped body rests on the floor instead of
-falling through it.
+Models (`MODELS`): ``"sero"`` (the default) is the model the paper's numbers come from,
+SeRO's parameter values applied to gymnasium's MuJoCo files (``assets/gymnasium``, MIT), with
+SeRO's resets and spawns; ``"brax"`` is the project's faster model, Brax's files with every
+body geom colliding with the floor (``assets/*.xml``), Euler integration and few solver
+iterations. In both, a flipped body rests on the floor instead of falling through it.
 
 The env does *not* reset itself: `step` reports ``info["termination"]`` and
 ``info["truncation"]`` (the time limit) separately and ``done`` = either; the trainer resets
@@ -39,6 +42,8 @@ ASSETS = pathlib.Path(__file__).parent / "assets"
 TASKS = ("ant", "halfcheetah", "hopper", "walker2d")
 Phase = Literal["train", "recover"]
 PHASES = typing.get_args(Phase)
+Model = Literal["sero", "brax"]
+MODELS = typing.get_args(Model)
 EPISODE_LENGTH = 1000
 
 
@@ -111,17 +116,20 @@ class RecoveryEnv(PipelineEnv):
     """
 
     xml: str
+    model_name: str = "brax"  # the entry of `MODELS` this class builds
     n_frames: int = 5
     z_index: int = 1  # qpos index of the root height (used to rest spawn poses on the floor)
     mjx_opt: dict = {}
+    rest_spawn_on_floor: bool = True  # lower or raise the recovery spawn onto the floor
 
     def __init__(self, phase: str = "train", episode_length: int = EPISODE_LENGTH):
         if phase not in PHASES:
             raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
         if episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {episode_length}")
-        path = ASSETS / self.xml
-        self.mj_model = mujoco.MjModel.from_xml_path(str(path))
+        spec = mujoco.MjSpec.from_file(str(ASSETS / self.xml))
+        self.edit_model(spec)
+        self.mj_model = spec.compile()
         sys = mjcf.load_model(self.mj_model)
         if jax.process_count() > 1:
             # mjx.put_model (inside load_model) places the model on the *global* device 0,
@@ -138,10 +146,14 @@ class RecoveryEnv(PipelineEnv):
         self._floor = _check_supported_geoms(self.mj_model)
         self._init_q = np.asarray(self.mj_model.qpos0 if self.init_qpos() is None
                                   else self.init_qpos(), dtype=np.float64)
-        self._spawn_q = jnp.asarray(
-            _rest_on_floor(self.mj_model, self.recovery_qpos(), self.z_index), jnp.float32)
+        spawn = self.recovery_qpos()
+        if self.rest_spawn_on_floor:
+            spawn = _rest_on_floor(self.mj_model, spawn, self.z_index)
+        self._spawn_q = jnp.asarray(spawn, jnp.float32)
 
     # --- task definition (overridden per task) ---
+    def edit_model(self, spec: mujoco.MjSpec) -> None:
+        """Changes to the model file, applied to its spec before it is compiled."""
     def init_qpos(self) -> np.ndarray | None:
         return None
 
@@ -386,8 +398,44 @@ class Walker2d(_Planar):
         return ~healthy
 
 
-_REGISTRY: dict[str, Callable[..., RecoveryEnv]] = {
-    "ant": Ant, "halfcheetah": HalfCheetah, "hopper": Hopper, "walker2d": Walker2d}
+def _set_joint_ranges(spec: mujoco.MjSpec, degrees: dict[str, tuple[float, float]]) -> None:
+    """Sets each named hinge's range, given in degrees, whatever unit the file uses."""
+    scale = 1.0 if spec.compiler.degree else np.pi / 180.0
+    for name, (lo, hi) in degrees.items():
+        spec.joint(name).range = [lo * scale, hi * scale]
+
+
+class AntSero(Ant):
+    """Ant on SeRO's model: gymnasium's ant.xml (RK4, dt 0.01 x 5 frames, geom margin 0.01,
+    MuJoCo's default solver) with SeRO's ankle ranges, 0..70 / -70..0 degrees (gymnasium's
+    are 30..70 / -70..-30). Normal reset: qpos0 (torso z 0.75, legs flat) + U(-0.1, 0.1) on
+    positions and N(0, 0.1^2) on velocities. Recovery spawn: qpos0 rolled 180 degrees about x,
+    torso z 0.25, no noise (SeRO's AntNormalEnv and AntOODEnv)."""
+
+    xml = "gymnasium/ant.xml"
+    model_name = "sero"
+    mjx_opt = {}
+    rest_spawn_on_floor = False
+    ankle_ranges = {"ankle_1": (0.0, 70.0), "ankle_2": (-70.0, 0.0), "ankle_3": (-70.0, 0.0),
+                    "ankle_4": (0.0, 70.0)}
+
+    def edit_model(self, spec):
+        _set_joint_ranges(spec, self.ankle_ranges)
+
+    def init_qpos(self):
+        return None
+
+    def recovery_qpos(self):
+        q = self._init_q.copy()
+        q[2] = 0.25
+        q[3:7] = [0.0, 1.0, 0.0, 0.0]
+        return q
+
+
+# name -> model -> class
+_REGISTRY: dict[str, dict[str, Callable[..., RecoveryEnv]]] = {
+    "ant": {"sero": AntSero, "brax": Ant}, "halfcheetah": {"brax": HalfCheetah},
+    "hopper": {"brax": Hopper}, "walker2d": {"brax": Walker2d}}
 
 
 def known_envs() -> tuple[str, ...]:
@@ -395,25 +443,48 @@ def known_envs() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def register(name: str, env_class: Callable[..., RecoveryEnv], overwrite: bool = False) -> None:
-    """Adds a task: `env_class(phase=..., episode_length=...)` builds it (a `RecoveryEnv`
-    subclass: its model file (`xml`, a path relative to srlar_jax/assets or absolute), task
-    reward, observation, OOD predicate and spawn pose). Afterwards `make(name)`, `Config(env=
-    name, ...)` and the trainer accept it."""
+def models(name: str) -> tuple[str, ...]:
+    """The models task `name` can be built on (`MODELS` entries or a registered one's)."""
+    return tuple(_REGISTRY.get(name, {}))
+
+
+def default_model(name: str) -> str:
+    """The model `make` builds task `name` on when none is given: SeRO's where it has one."""
+    have = models(name)
+    if not have:
+        raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(known_envs())}")
+    return "sero" if "sero" in have else have[0]
+
+
+def register(name: str, env_class: Callable[..., RecoveryEnv], overwrite: bool = False,
+             model: str = "sero") -> None:
+    """Adds a task on `model`: `env_class(phase=..., episode_length=...)` builds it (a
+    `RecoveryEnv` subclass: its model file (`xml`, a path relative to srlar_jax/assets or
+    absolute), task reward, observation, OOD predicate and spawn pose). Afterwards
+    `make(name)`, `Config(env=name, model=model, ...)` and the trainer accept it."""
     if not isinstance(name, str) or not name:
         raise ValueError(f"an env name must be a non-empty string, got {name!r}")
-    if name in _REGISTRY and not overwrite:
-        raise ValueError(f"env {name!r} is already registered; pass overwrite=True to replace it")
-    _REGISTRY[name] = env_class
+    if not isinstance(model, str) or not model:
+        raise ValueError(f"a model name must be a non-empty string, got {model!r}")
+    if model in _REGISTRY.get(name, {}) and not overwrite:
+        raise ValueError(f"env {name!r} on model {model!r} is already registered; pass "
+                         "overwrite=True to replace it")
+    _REGISTRY.setdefault(name, {})[model] = env_class
     make.cache_clear()
 
 
 @functools.lru_cache(maxsize=None)
-def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH) -> RecoveryEnv:
-    """Builds task `name` (one of `known_envs()`) in `phase` ("train" or "recover")."""
+def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH,
+         model: str | None = None) -> RecoveryEnv:
+    """Builds task `name` (one of `known_envs()`) in `phase` ("train" or "recover") on `model`
+    (one of `models(name)`; None: `default_model(name)`)."""
     if name not in _REGISTRY:
         raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(known_envs())}")
-    return _REGISTRY[name](phase=phase, episode_length=episode_length)
+    model = default_model(name) if model is None else model
+    if model not in _REGISTRY[name]:
+        raise UnknownEnvError(f"env {name!r} has no model {model!r}; its models: "
+                              f"{', '.join(models(name))}")
+    return _REGISTRY[name][model](phase=phase, episode_length=episode_length)
 
 
 def transition(state: State, action: jax.Array, next_state: State) -> Transition:

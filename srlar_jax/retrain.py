@@ -138,7 +138,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                   "discriminator": discriminator.init(k_disc, jnp.zeros((1, r.embed_dim)),
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
-        # sac_state holds pi_pre's networks here (the trainer loads them before this init).
+        # sac_state holds all of pi_pre's networks here, its critic included.
         return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:

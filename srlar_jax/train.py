@@ -119,13 +119,13 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 
     `initial_networks` (a tree as `checkpoint.load_pretrained` returns: policy, critics,
     log-alpha, normaliser) replaces the fresh networks of every seed: a warm start. Optimiser
-    states start fresh and the buffer is prefilled with random actions as in a new run.
-    `retrain.reset_temperature` leaves the log-alpha out (alpha starts at sac.init_alpha).
-    Method "sero" retrains as SeRO does: only the policy (and its normaliser) is loaded, unless
-    `retrain.sero.load_critic`, and `initial_networks["sero_variance_max"]` (the training
-    phase's m_j) is required. `initial_networks["anchor_set"]` (optional, a
-    `retrain.AnchorSet` saved beside pi_pre) replaces the anchor rollout at init."""
-    env = envs.make(config.env, config.phase, config.episode_length)
+    states start fresh and the buffer is prefilled with random actions as in a new run. In
+    retraining only pi_pre's actor and normaliser are loaded, its critics too with
+    `retrain.load_critic` and its log-alpha unless `retrain.reset_temperature`. Method "sero"
+    needs `initial_networks["sero_variance_max"]` (the training phase's m_j).
+    `initial_networks["anchor_set"]` (optional, a `retrain.AnchorSet` saved beside pi_pre)
+    replaces the anchor rollout at init."""
+    env = config.make_env()
     obs_size = env.observation_size
     recover = config.phase == "recover"
     if recover and initial_networks is None:
@@ -136,23 +136,24 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     initial_networks = dict(initial_networks or {}) or None
     variance_max = initial_networks.pop("sero_variance_max", None) if initial_networks else None
     anchor_set = initial_networks.pop("anchor_set", None) if initial_networks else None
-    if recover and use_sero:
-        if variance_max is None:
-            raise ValueError("method 'sero' retrains a dropout actor trained with "
-                             "`--phase train --retrain.method sero`: initial_networks lacks "
-                             "its 'sero_variance_max'")
-        keep = ["policy_params", "normalizer"] + (
-            ["q_params", "target_q_params"] if r.sero.load_critic else [])
+    if recover and use_sero and variance_max is None:
+        raise ValueError("method 'sero' retrains a dropout actor trained with "
+                         "`--phase train --retrain.method sero`: initial_networks lacks "
+                         "its 'sero_variance_max'")
+    # pi_pre as loaded: the retrainer's labels and anchor rollout use its critic, loaded or not.
+    pretrained = initial_networks
+    if recover:
+        keep = (["policy_params", "normalizer"]
+                + (["q_params", "target_q_params"] if r.load_critic else [])
+                + ([] if r.reset_temperature else ["log_alpha"]))
         initial_networks = {k: initial_networks[k] for k in keep}
-    elif recover and r.reset_temperature:
-        initial_networks.pop("log_alpha", None)
     kl_beta = r.kl_beta if recover and r.uses_kl else 0.0
     sac = make_sac(obs_size, env.action_size, dataclasses.replace(
         config.sac, kl_beta=kl_beta, kl_where=r.kl_where, kl_start_update=r.kl_start_update,
         actor_dropout=r.sero.dropout if use_sero else 0.0,
         consolidation_coef=r.sero.consol_coef if recover and use_sero else 0.0))
     sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
-    retrainer = (retrain.make_retrainer(config, envs.make(config.env, "train", config.episode_length),
+    retrainer = (retrain.make_retrainer(config, config.make_env("train"),
                                         sac, anchor_set) if recover else None)
     label_returns = recover and config.retrain.uses_aux_reward
     shards = config.data_shards
@@ -288,7 +289,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                 **initial_networks,
                 reference_policy_params=initial_networks["policy_params"],
                 reference_normalizer=initial_networks["normalizer"])
-        rstate = retrainer.init(sac_state, k_ret) if recover else None
+        rstate = retrainer.init(sac_state.replace(**pretrained), k_ret) if recover else None
         sstate = sero.init(variance_max) if use_sero else None
         env_shape = jax.eval_shape(lambda k: v_reset(jax.random.split(k, n_envs)), key)
         env_state = shard_data(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), env_shape))
@@ -508,7 +509,7 @@ def memory_estimate(config: Config) -> dict[str, int]:
     """Bytes the run's largest arrays take on the device, from shapes alone (nothing is
     allocated): the replay buffers and the env states (running, restart and evaluation
     batches), over all seeds. Networks, batches and XLA's scratch space come on top."""
-    env = envs.make(config.env, config.phase, config.episode_length)
+    env = config.make_env()
     nbytes = lambda tree: sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
                               for x in jax.tree.leaves(tree))
     state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
