@@ -414,7 +414,10 @@ class AntSero(Ant):
 
     xml = "gymnasium/ant.xml"
     model_name = "sero"
-    mjx_opt = {}
+    # MJX's solver at 8 iterations and 8 line-search steps follows native MuJoCo at its defaults
+    # (100 and 50) as closely as MJX at those defaults does (tests/test_envs.py); in float32
+    # MJX rarely meets the default tolerance, so the defaults run all 100 iterations.
+    mjx_opt = {"iterations": 8, "ls_iterations": 8}
     rest_spawn_on_floor = False
     ankle_ranges = {"ankle_1": (0.0, 70.0), "ankle_2": (-70.0, 0.0), "ankle_3": (-70.0, 0.0),
                     "ankle_4": (0.0, 70.0)}
