@@ -7,7 +7,7 @@
 set -u
 env=${1:?task}; limit=${2:-480}; out=${OUT:-/tmp/out}; mkdir -p "$out"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
-for method in sero sac; do
+for method in ${METHODS:-sero sac}; do
   dir=runs/paper-$env-train-$method
   if [ -f "$dir/config.json" ]; then how=(--resume "$dir"); else how=(--run-dir "$dir"); fi
   python3 -m srlar_jax.train --env "$env" --phase train --retrain.method "$method" \
@@ -15,7 +15,7 @@ for method in sero sac; do
     > "$out/$method.log" 2>&1 &
 done
 wait
-for method in sero sac; do
+for method in ${METHODS:-sero sac}; do
   dir=runs/paper-$env-train-$method
   tar czf "$out/$method.tgz" -C "$dir" config.json metrics.csv summary.json pretrained 2>/dev/null
   tail -4 "$out/$method.log"
