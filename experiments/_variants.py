@@ -26,7 +26,7 @@ def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Conf
     """The preset of `env` at `size` for variant `name`'s phase, with its retraining method
     and the top-level config fields in `changes`."""
     phase, method = VARIANTS[name]
-    base = config_lib.preset(env, size, phase)
+    base = config_lib.preset(env, size, phase, protocol="fast")
     cfg = dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, method=method),
                               **changes)
     if name in RETRAIN_CHANGES:

@@ -40,7 +40,7 @@ def main():
     p.add_argument("--out", type=pathlib.Path, required=True)
     a = p.parse_args()
 
-    base = config_lib.preset(a.env, a.size, a.phase, num_seeds=a.num_seeds)
+    base = config_lib.preset(a.env, a.size, a.phase, num_seeds=a.num_seeds, protocol="fast")
     # Enough iterations for (1 warm-up + chunks) chunks of the requested length.
     total = base.min_replay_size + (a.chunks + 1) * a.iterations_per_chunk * base.steps_per_iteration
     cfg = dataclasses.replace(base, total_env_steps=total, num_evals=a.chunks + 1)

@@ -210,7 +210,7 @@ def bench_env_steps(args) -> list[dict]:
     from brax import envs as brax_envs
     from srlar_jax import envs as our_envs
 
-    builders = {"ours": lambda task: our_envs.make(task, "train"),
+    builders = {"ours": lambda task: our_envs.make(task, "train", model="brax"),
                 "brax": lambda task: brax_envs.get_environment(BRAX_NAMES[task], backend="mjx")}
     rows = []
     for task in args.tasks:
@@ -278,7 +278,7 @@ def brax_training_env(task: str):
             nstate = self.env.step(state, action)
             return nstate.replace(info={**nstate.info, "steps": state.info["steps"]})
 
-    return StepCountFromBrax(our_envs.make(task, "train", episode_length=2**30))
+    return StepCountFromBrax(our_envs.make(task, "train", episode_length=2**30, model="brax"))
 
 
 def check_brax_adapter(task: str = "ant", episode_length: int = 3, n_steps: int = 7) -> dict:
@@ -386,7 +386,7 @@ def our_config(args, num_seeds: int, method: str = "sac", encoder_update_every: 
     # Brax's num_evals counts its initial eval at step 0; it then splits training into
     # num_evals - 1 epochs, each followed by an eval. Our chunks are that: num_evals - 1 chunks.
     phase = "train" if method == "sac" else "recover"
-    base = config_lib.preset("ant", "full", phase=phase)
+    base = config_lib.preset("ant", "full", phase=phase, protocol="fast")
     return config_lib.preset(
         "ant", "full", phase=phase, num_envs=args.sac_num_envs, num_seeds=num_seeds,
         retrain=dataclasses.replace(base.retrain, method=method,
@@ -397,7 +397,7 @@ def our_config(args, num_seeds: int, method: str = "sac", encoder_update_every: 
         num_eval_envs=args.num_eval_envs, episode_length=args.episode_length,
         sac=SACConfig(reward_scaling=args.reward_scaling, discount=args.discount,
                       learning_rate=args.learning_rate, alpha_learning_rate=args.alpha_lr,
-                      policy_hidden=tuple(args.hidden), critic_hidden=tuple(args.hidden)))
+                      policy_hidden=tuple(args.hidden), critic_hidden=tuple(args.hidden)), protocol="fast")
 
 
 def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_every: int = 1,

@@ -26,8 +26,8 @@ env_name, variant = sys.argv[1], sys.argv[2]
 if variant == "off":  # Brax's physics called directly: traced anew at every call site
     envs.RecoveryEnv._physics = lambda self, name: functools.partial(getattr(PipelineEnv, name), self)
 cfg = config_lib.preset(env_name, "demo", "recover", num_envs=8, total_env_steps=600,
-                        num_evals=2, episode_length=30)
-env = envs.make(cfg.env, "train", cfg.episode_length)
+                        num_evals=2, episode_length=30, protocol="fast")
+env = envs.make(cfg.env, "train", cfg.episode_length, model="brax")
 state = make_sac(env.observation_size, env.action_size, cfg.sac).init(jax.random.PRNGKey(42))
 pi_pre = checkpoint.pretrained_networks(state)
 t0 = time.perf_counter()

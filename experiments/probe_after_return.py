@@ -103,8 +103,8 @@ def main():
     a = p.parse_args()
     before = evaluate.load_run_policy(a.before) if a.before else None
     cfg = sac_lib.SACConfig()
-    env = envs.make("ant", "recover")
-    pi_pre = checkpoint.shipped_dir("ant") if a.pi_pre == "shipped" else a.pi_pre
+    env = envs.make("ant", "recover", model="brax")
+    pi_pre = checkpoint.shipped_dir("ant", model="brax") if a.pi_pre == "shipped" else a.pi_pre
     nets, _ = checkpoint.load_pretrained_dir(pi_pre, "ant", env.observation_size,
                                              env.action_size, cfg)
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)

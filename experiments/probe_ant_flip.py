@@ -46,7 +46,7 @@ def _env():
     global _ENV
     if _ENV is None:
         from srlar_jax import envs
-        _ENV = envs.make("ant", "recover")
+        _ENV = envs.make("ant", "recover", model="brax")
     return _ENV
 
 
@@ -473,7 +473,7 @@ def pi_pre_protocol(episodes, deterministic, steps=CONTROL_STEPS, seed=0):
     from srlar_jax import sac as sac_lib
     env = _env()
     cfg = sac_lib.SACConfig()
-    nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
+    nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg, model="brax")
     sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
     act = jax.jit(lambda o, k: sac.policy(nets["policy_params"], nets["normalizer"], o, k,
                                           deterministic=deterministic))

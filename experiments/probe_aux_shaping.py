@@ -119,7 +119,7 @@ def main():
     if sorted(args.updates) != args.updates or args.updates[0] < 0:
         p.error("--updates must be non-negative and increasing")
 
-    base = config_lib.preset(args.env, "full", "recover")
+    base = config_lib.preset(args.env, "full", "recover", protocol="fast")
     changes = {}
     for item in args.retrain:
         name, _, value = item.partition("=")

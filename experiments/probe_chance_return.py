@@ -140,7 +140,7 @@ def make_env(task: str, joints: str, steps: int):
     """The recovery env of `task`, on our model or with SeRO's joints (a subclass whose model
     file is the edited copy, written to a temporary directory)."""
     if joints == "ours":
-        return envs.make(task, "recover", episode_length=steps)
+        return envs.make(task, "recover", episode_length=steps, model="brax")
     import tempfile
 
     base = _task_class(task)
@@ -159,7 +159,7 @@ def _cheetah(joints: str = "ours", thigh_deg: float | None = None,
     with the back thigh at `thigh_deg`, rested on the floor)."""
     import mujoco
 
-    env = envs.make("halfcheetah", "recover")
+    env = envs.make("halfcheetah", "recover", model="brax")
     m, spawn = env.mj_model, np.asarray(env._spawn_q, np.float64)
     if joints == "sero":
         m = mujoco.MjModel.from_xml_string(sero_joints_xml("halfcheetah"))
@@ -295,7 +295,7 @@ def main(argv=None) -> int:
         policies = [(f"random-k{h}", random_policy(env.action_size, h)) for h in a.holds]
         if not a.no_pi_pre and a.mjx_joints == "ours":
             cfg = sac_lib.SACConfig()
-            nets, _ = checkpoint.load_pretrained(task, env.observation_size, env.action_size, cfg)
+            nets, _ = checkpoint.load_pretrained(task, env.observation_size, env.action_size, cfg, model="brax")
             sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
             policies.append(("pi_pre", lambda obs, key, t, sac=sac, nets=nets: sac.policy(
                 nets["policy_params"], nets["normalizer"], obs, key, deterministic=True)))

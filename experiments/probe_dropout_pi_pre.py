@@ -44,7 +44,7 @@ def uncertainty_by_state_kind(pol, variance_max, episodes: int, u_steps: int, se
     """u(s) on pi_pre's normal-env states (dropout off, deterministic) and on flipped states
     under uniform random actions."""
     vm = jnp.asarray(variance_max, jnp.float32)
-    normal, flipped = envs.make(pol.env_name, "train"), envs.make(pol.env_name, "recover")
+    normal, flipped = envs.make(pol.env_name, "train", model="brax"), envs.make(pol.env_name, "recover", model="brax")
     plain = make_sac(normal.observation_size, normal.action_size,
                      dataclasses.replace(pol.sac.config, actor_dropout=0.0))
 

@@ -88,7 +88,7 @@ def load_run_state(path: pathlib.Path, seed: int = 0):
     run_dir, policy_dir = policy_dirs(path)
     cfg = json.loads((run_dir / "config.json").read_text())["config"]
     sac_config = evaluate.sac_config_from_dict(cfg.get("sac"))
-    env = envs.make(cfg["env"], "train")
+    env = envs.make(cfg["env"], "train", model="brax")
     sac = sac_lib.make_sac(env.observation_size, env.action_size, sac_config)
     n = checkpoint.saved_shapes(policy_dir)["num_updates"][0]
     one = jax.eval_shape(sac.init, jax.random.PRNGKey(0))
@@ -171,7 +171,7 @@ def main():
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args()
 
-    env = envs.make("ant", "recover")
+    env = envs.make("ant", "recover", model="brax")
     obs, ood, next_ood = collect_states(env, a.envs, a.steps, a.hold, jax.random.PRNGKey(a.seed))
     rng = np.random.default_rng(a.seed)
     idx_in, idx_ood = np.flatnonzero(ood < 0.5), np.flatnonzero(ood > 0.5)
@@ -181,10 +181,10 @@ def main():
           f"{len(idx_turn)} are the last step of a turn-over (the next state is back)")
     if len(idx_in) == 0:
         raise SystemExit("no in-distribution state was reached: raise --envs or --steps")
-    anchors = checkpoint.load_anchor_set(checkpoint.shipped_dir("ant"), env.observation_size,
+    anchors = checkpoint.load_anchor_set(checkpoint.shipped_dir("ant", model="brax"), env.observation_size,
                                          env.action_size)
     if anchors is None:
-        raise SystemExit(f"no anchor set in {checkpoint.shipped_dir('ant')}")
+        raise SystemExit(f"no anchor set in {checkpoint.shipped_dir('ant', model='brax')}")
     half = a.batch // 2
     ood_half = obs[rng.choice(idx_ood, a.batch - half)]
     # Each batch: half in-distribution states of one kind (the KL's states), half OOD.
@@ -204,7 +204,7 @@ def main():
         cfg, sac, state = load_run_state(run)
         if pre is None:
             pre, _ = checkpoint.load_pretrained(cfg["env"], env.observation_size,
-                                                env.action_size, sac.config)
+                                                env.action_size, sac.config, model="brax")
         measure = jax.jit(lambda s, o, d, k: balance(sac, s, pre, o, d, k))
         for group, in_obs in groups.items():
             batch_obs = jnp.asarray(np.concatenate([in_obs, ood_half]))

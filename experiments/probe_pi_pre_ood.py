@@ -22,8 +22,8 @@ def main():
     p.add_argument("--steps", type=int, default=50)
     a = p.parse_args()
     cfg = sac_lib.SACConfig()
-    normal, flipped = envs.make(a.env, "train"), envs.make(a.env, "recover")
-    nets, _ = checkpoint.load_pretrained(a.env, normal.observation_size, normal.action_size, cfg)
+    normal, flipped = envs.make(a.env, "train", model="brax"), envs.make(a.env, "recover", model="brax")
+    nets, _ = checkpoint.load_pretrained(a.env, normal.observation_size, normal.action_size, cfg, model="brax")
     sac = sac_lib.make_sac(normal.observation_size, normal.action_size, cfg)
     for name, env in (("normal", normal), ("flipped", flipped)):
         step = jax.jit(jax.vmap(env.step))

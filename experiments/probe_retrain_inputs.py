@@ -19,8 +19,8 @@ from srlar_jax import checkpoint, envs, sac as sac_lib
 
 def main():
     cfg = sac_lib.SACConfig()
-    normal, flipped = envs.make("ant", "train"), envs.make("ant", "recover")
-    nets, _ = checkpoint.load_pretrained("ant", normal.observation_size, normal.action_size, cfg)
+    normal, flipped = envs.make("ant", "train", model="brax"), envs.make("ant", "recover", model="brax")
+    nets, _ = checkpoint.load_pretrained("ant", normal.observation_size, normal.action_size, cfg, model="brax")
     sac = sac_lib.make_sac(normal.observation_size, normal.action_size, cfg)
 
     @jax.jit
@@ -29,7 +29,7 @@ def main():
         mean, _ = sac.actor.apply(nets["policy_params"], x)
         return jnp.min(sac.critic.apply(nets["target_q_params"], x, jnp.tanh(mean)), -1)
 
-    anchors = checkpoint.load_anchor_set(checkpoint.shipped_dir("ant"), normal.observation_size,
+    anchors = checkpoint.load_anchor_set(checkpoint.shipped_dir("ant", model="brax"), normal.observation_size,
                                          normal.action_size)
     print(f"anchor set: return_to_go median {np.median(anchors.return_to_go):.1f}, "
           f"max {anchors.return_to_go.max():.1f}; V_pre median {np.median(value(anchors.obs)):.1f}")

@@ -46,7 +46,7 @@ def main():
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args()
 
-    base = config_lib.preset(args.env, "full", "recover")
+    base = config_lib.preset(args.env, "full", "recover", protocol="fast")
     cfg = dataclasses.replace(
         base, num_seeds=1, num_envs=args.num_envs, min_replay_size=args.min_replay_size,
         total_env_steps=args.min_replay_size + 4 * args.num_envs * base.unroll_length,

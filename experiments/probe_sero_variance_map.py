@@ -32,7 +32,7 @@ def main():
     cfg = config_lib.preset("ant", "demo", phase="train", retrain=RetrainConfig(method="sero"),
                             num_envs=a.envs, total_env_steps=a.steps, min_replay_size=1024,
                             num_evals=a.chunks,
-                            sac=SACConfig(policy_hidden=(256, 256), critic_hidden=(64, 64)))
+                            sac=SACConfig(policy_hidden=(256, 256), critic_hidden=(64, 64)), protocol="fast")
     trainer = train.make_trainer(cfg)
     init, chunk = jax.jit(trainer.init), jax.jit(trainer.run_chunk)
     rs = init(jax.random.PRNGKey(a.seed))

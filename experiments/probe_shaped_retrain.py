@@ -101,7 +101,7 @@ def run(shaping: float, method: str, args) -> list[dict]:
     `--num-seeds`) vmapped in one program."""
     name = f"{args.env}_shaped_{shaping:g}".replace(".", "_")
     envs.register(name, shaped_class(args.env, shaping), overwrite=True)
-    base = config_lib.preset(args.env, "demo", "recover")
+    base = config_lib.preset(args.env, "demo", "recover", protocol="fast")
     cfg = dataclasses.replace(
         base, env=name, num_envs=args.num_envs, total_env_steps=args.total_env_steps,
         episode_length=args.episode_length, num_evals=args.num_evals,
@@ -112,8 +112,8 @@ def run(shaping: float, method: str, args) -> list[dict]:
         cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
                                                                    aux_alpha=args.aux_alpha))
     config_lib.validate(cfg)
-    env = envs.make(name, "recover", cfg.episode_length)
-    source = pathlib.Path(args.pretrained or checkpoint.shipped_dir(args.env))
+    env = envs.make(name, "recover", cfg.episode_length, model="brax")
+    source = pathlib.Path(args.pretrained or checkpoint.shipped_dir(args.env, model="brax"))
     pi_pre, meta = checkpoint.load_pretrained_dir(source, args.env, env.observation_size,
                                                   env.action_size, cfg.sac)
     initial = dict(pi_pre)  # pi_pre itself is scored below, without the anchor set

@@ -44,7 +44,7 @@ def load_actors(names, env):
         if name == "zero":
             actors[name] = lambda obs: jnp.zeros(obs.shape[:-1] + (env.action_size,))
         elif name == "pi_pre":
-            nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg)
+            nets, _ = checkpoint.load_pretrained("ant", env.observation_size, env.action_size, cfg, model="brax")
             sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg)
             actors[name] = lambda obs, sac=sac, nets=nets: sac.policy(
                 nets["policy_params"], nets["normalizer"], obs, deterministic=True)
@@ -123,7 +123,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args()
-    env = envs.make("ant", "recover")
+    env = envs.make("ant", "recover", model="brax")
     actors = load_actors(a.policies, env)
     ood, next_ood, alt = jax.device_get(
         make_probe(env, actors, a.envs, a.steps, a.hold)(jax.random.PRNGKey(a.seed)))

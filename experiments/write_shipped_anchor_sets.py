@@ -26,9 +26,9 @@ def main():
     p.add_argument("--sero", action="store_true", help="beside <env>-sero, SeRO's dropout actor")
     a = p.parse_args()
     for name in a.envs:
-        cfg = config_lib.preset(name, "full", phase="recover")
-        env = envs.make(name, "train", cfg.episode_length)
-        path = checkpoint.shipped_dir(name, "sero" if a.sero else "srlar")
+        cfg = config_lib.preset(name, "full", phase="recover", protocol="fast")
+        env = envs.make(name, "train", cfg.episode_length, model="brax")
+        path = checkpoint.shipped_dir(name, "sero" if a.sero else "srlar", model="brax")
         target = path / checkpoint.ANCHORS
         if target.exists():
             if not a.overwrite:

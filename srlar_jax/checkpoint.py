@@ -180,20 +180,35 @@ def load_pretrained_dir(path, env_name: str, obs_size: int, action_size: int,
 
 
 def load_pretrained(env_name: str, obs_size: int, action_size: int, sac_config,
-                    root=PRETRAINED) -> tuple[dict, dict]:
-    """(networks, metadata) of the training-phase policy shipped for `env_name`."""
+                    model: str = "sero", method: str = "srlar", root=PRETRAINED
+                    ) -> tuple[dict, dict]:
+    """(networks, metadata) of the training-phase policy shipped for `env_name` on `model`."""
+    path = shipped_dir(env_name, method, model, root)
+    if not (path / "pretrained.json").exists():
+        raise CheckpointError(f"no pretrained policy shipped for {env_name!r} on model "
+                              f"{model!r} (method {method}) under {root}; shipped: "
+                              f"{', '.join(shipped(root)) or 'none'}")
+    return load_pretrained_dir(path, env_name, obs_size, action_size, sac_config)
+
+
+def shipped(root=PRETRAINED) -> list[str]:
+    """The shipped policies as "<model>/<dir>" names."""
     root = pathlib.Path(root)
-    if not (root / env_name / "pretrained.json").exists():
-        known = sorted(p.name for p in root.iterdir()) if root.exists() else []
-        raise CheckpointError(f"no pretrained policy for {env_name!r} under {root}; "
-                              f"shipped: {', '.join(known) or 'none'}")
-    return load_pretrained_dir(root / env_name, env_name, obs_size, action_size, sac_config)
+    return sorted(f"{m.name}/{d.name}" for m in root.iterdir() if m.is_dir()
+                  for d in m.iterdir() if (d / "pretrained.json").exists()) if root.exists() else []
 
 
-def shipped_dir(env_name: str, method: str = "srlar", root=PRETRAINED) -> pathlib.Path:
-    """Where the policy shipped for `env_name` lives: SAC's training phase for every method but
-    SeRO, whose dropout actor is trained apart (`<env>-sero`)."""
-    return pathlib.Path(root) / (f"{env_name}-sero" if method == "sero" else env_name)
+def shipped_dir(env_name: str, method: str = "srlar", model: str = "sero",
+                root=PRETRAINED) -> pathlib.Path:
+    """Where the policy shipped for `env_name` on `model` lives: `<model>/<env>` for SAC's
+    training phase (every method but SeRO), `<model>/<env>-sero` for SeRO's dropout actor."""
+    return pathlib.Path(root) / model / (f"{env_name}-sero" if method == "sero" else env_name)
+
+
+def pretrained_model(meta: dict) -> str:
+    """The env model a pretrained.json's policy was trained on (policies from before the model
+    switch were trained on the brax model)."""
+    return meta.get("model", "brax")
 
 
 # How a pretrained.json's sero_variance_max was recorded (its "sero_variance_from"). Maps

@@ -269,14 +269,22 @@ def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     env = cfg.make_env()
     obs_size = env.observation_size
     sero = cfg.retrain.method == "sero"
-    path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method) if source == "shipped"
+    path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model) if source == "shipped"
             else pathlib.Path(source))
-    if sero and source == "shipped" and not path.exists():
+    if source == "shipped" and not path.exists():
+        actor = "SeRO's dropout actor" if sero else "SAC's actor"
         raise checkpoint.CheckpointError(
-            f"no SeRO pretrained policy is shipped for {cfg.env!r} yet (expected {path}); "
-            f"train one with `python -m srlar_jax.train --env {cfg.env} --phase train "
-            "--retrain.method sero` and pass its run_dir/pretrained as --retrain.pretrained")
+            f"no pretrained policy ({actor}) is shipped for {cfg.env!r} on model {cfg.model!r} "
+            f"yet (expected {path}); shipped: {', '.join(checkpoint.shipped())}. Train one "
+            f"with `python -m srlar_jax.train --env {cfg.env} --phase train --model {cfg.model}"
+            + (" --retrain.method sero" if sero else "") + "` and pass its run_dir/pretrained "
+            "as --retrain.pretrained, or choose another --model or --retrain.method")
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
+    trained_on = checkpoint.pretrained_model(meta)
+    if trained_on != cfg.model:
+        raise checkpoint.CheckpointError(
+            f"{path} holds a policy trained on model {trained_on!r}, this run is on model "
+            f"{cfg.model!r}: pass --model {trained_on} or a policy trained on {cfg.model!r}")
     if sero:
         tree["sero_variance_max"] = checkpoint.sero_variance_max(meta, path, cfg.sac)
     if cfg.phase == "recover" and cfg.retrain.uses_aux_reward:

@@ -79,6 +79,7 @@ class LoadedPolicy:
     source: str  # a one-line description for the report
     episode_length: int  # the run's time limit, or envs.EPISODE_LENGTH for a pretrained dir
     method: str = "srlar"
+    model: str = "brax"  # the env model it was trained on
 
 
 def sac_config_from_dict(d: dict | None, dropout: float = 0.0) -> SACConfig:
@@ -97,8 +98,8 @@ def _sero_dropout(retrain: dict | None) -> float:
     return float(((retrain or {}).get("sero") or {}).get("dropout", SeroConfig().dropout))
 
 
-def _env_sizes(env_name: str) -> tuple[int, int]:
-    env = envs.make(env_name, "train")
+def _env_sizes(env_name: str, model: str) -> tuple[int, int]:
+    env = envs.make(env_name, "train", model=model)
     return env.observation_size, env.action_size
 
 
@@ -133,9 +134,10 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
         raise EvaluateError(f"unknown env {env_name!r} (config.json of {run_dir}); known envs: "
                             f"{', '.join(envs.TASKS)}")
     method = (cfg.get("retrain") or {}).get("method", "srlar")
+    model = cfg.get("model", "brax")  # runs from before the model switch ran on brax
     dropout = _sero_dropout(cfg.get("retrain")) if method == "sero" else 0.0
     sac_config = sac_config_from_dict(cfg.get("sac"), dropout)
-    obs_size, action_size = _env_sizes(env_name)
+    obs_size, action_size = _env_sizes(env_name, model)
     sac = make_sac(obs_size, action_size, sac_config)
     try:
         shapes = checkpoint.saved_shapes(policy_dir)
@@ -163,12 +165,13 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
                         f"{cfg.get('phase', '?')}"
                         + (f", method {method})" if cfg.get("phase") == "recover"
                            or method == "sero" else ")"),
-                        int(cfg.get("episode_length", envs.EPISODE_LENGTH)), method)
+                        int(cfg.get("episode_length", envs.EPISODE_LENGTH)), method, model)
 
 
-def load_pretrained_policy(source, env_name: str | None = None) -> LoadedPolicy:
+def load_pretrained_policy(source, env_name: str | None = None, model: str = "sero"
+                           ) -> LoadedPolicy:
     """The policy of a pretrained directory (params/ + pretrained.json) or, for
-    ``source="shipped"``, the one shipped for `env_name`. The network widths come from
+    ``source="shipped"``, SAC's one shipped for `env_name` on `model`. The network widths come from
     pretrained.json's "sac" entry (the defaults if it has none); `env_name` defaults to the
     directory's env and must match it. Raises `EvaluateError` for a missing directory, an env
     that does not match, and networks that do not fit."""
@@ -176,7 +179,7 @@ def load_pretrained_policy(source, env_name: str | None = None) -> LoadedPolicy:
         if env_name is None:
             raise EvaluateError("--pretrained shipped needs --env (one of "
                                 f"{', '.join(envs.TASKS)})")
-        path = checkpoint.shipped_dir(env_name)
+        path = checkpoint.shipped_dir(env_name, model=model)
     else:
         path = pathlib.Path(source)
     if not path.is_dir():
@@ -193,9 +196,10 @@ def load_pretrained_policy(source, env_name: str | None = None) -> LoadedPolicy:
         raise EvaluateError(f"unknown env {env_name!r} (of {path}); known envs: "
                             f"{', '.join(envs.TASKS)}")
     method = meta.get("method", "srlar")
+    model = checkpoint.pretrained_model(meta)
     sac_config = sac_config_from_dict(meta.get("sac"),
                                       _sero_dropout(None) if method == "sero" else 0.0)
-    obs_size, action_size = _env_sizes(env_name)
+    obs_size, action_size = _env_sizes(env_name, model)
     try:
         tree, meta = checkpoint.load_pretrained_dir(path, env_name, obs_size, action_size,
                                                     sac_config)
@@ -207,14 +211,14 @@ def load_pretrained_policy(source, env_name: str | None = None) -> LoadedPolicy:
                         jax.tree.map(jnp.asarray, tree["policy_params"]),
                         jax.tree.map(jnp.asarray, tree["normalizer"]),
                         f"{path} (pretrained, phase {meta.get('phase', '?')}{note})",
-                        envs.EPISODE_LENGTH, method)
+                        envs.EPISODE_LENGTH, method, model)
 
 
 def make_env(policy: LoadedPolicy, phase: str = "recover", num_steps: int | None = None
              ) -> envs.RecoveryEnv:
     """The env `policy` acts in, in `phase`, with a time limit of `num_steps` (default the
     policy's episode length)."""
-    return envs.make(policy.env_name, phase, int(num_steps or policy.episode_length))
+    return envs.make(policy.env_name, phase, int(num_steps or policy.episode_length), policy.model)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,6 +454,9 @@ def _parser() -> argparse.ArgumentParser:
                                           'or "shipped" (with --env)')
     p.add_argument("--env", choices=envs.TASKS, default=None,
                    help="the env (default: the run's or the pretrained directory's)")
+    p.add_argument("--model", choices=envs.MODELS, default="sero",
+                   help="with --pretrained shipped: the env model of the shipped policy "
+                        "(default sero)")
     p.add_argument("--policy-seed", type=int, default=0, help="which seed of the run (default 0)")
     p.add_argument("--phase", choices=envs.PHASES, default="recover",
                    help="recover (default: spawned out of distribution) or train (normal env)")
@@ -490,7 +497,7 @@ def _main(args) -> int:
             raise EvaluateError(f"--policy-seed must be >= 0, got {args.policy_seed}")
         policy = load_run_policy(args.run, args.policy_seed, args.env)
     else:
-        policy = load_pretrained_policy(args.pretrained, args.env)
+        policy = load_pretrained_policy(args.pretrained, args.env, args.model)
     steps = int(args.steps or policy.episode_length)
     env = make_env(policy, args.phase, steps)
     print(f"srlar_jax.evaluate: {policy.env_name} / phase {args.phase}: {args.episodes} "
