@@ -1,8 +1,9 @@
 """Return-based state-action abstraction (SRL-AR, Section 3.1, Algorithm 1, Eq. 1).
 
-- `returns_to_go`: the estimate of Z^pi(s, a) stored with every transition: the discounted
-  return within the rollout chunk, cut at terminations, bootstrapped with the target critic's
-  value where the chunk ends or the time limit cut the episode (DESIGN.md, "Returns and bins").
+- `episode_returns`: Z^pi(s, a) of every step of a finished episode, the discounted return of
+  the rest of the episode, bootstrapped only where the time limit cut it (DESIGN.md, "Returns
+  and bins"); `returns_to_go`: the short label, the return within a rollout chunk,
+  bootstrapped where the chunk ends.
 - `ReturnRange`, `bin_index`, `is_positive`: K equal-width bins over running return extremes
   kept on the device; B+ is the top `num_positive_bins` bins, B- the rest.
 - `pair_labels`: y = 1[bin(s1, a1) != bin(s2, a2)] (Algorithm 1).
@@ -46,6 +47,28 @@ def returns_to_go(rewards, terminations, truncations, bootstrap_values, discount
                         (rewards, terminations, truncations, bootstrap_values, last),
                         reverse=True)
     return z
+
+
+def episode_returns(rewards, length, bootstrap, discount: float):
+    """Z_k = sum_{i=k}^{n-1} gamma^(i-k) r_i + gamma^(n-k) bootstrap of episodes stored as rows.
+
+    `rewards` (..., L) holds each episode's rewards from its first step, `length` (...) its n
+    steps (entries from n on are ignored), `bootstrap` (...) V of its last next state (0 where
+    it terminated). Returns (..., L), 0 from n on. Z_k = r_k + gamma Z_{k+1} composed as affine
+    maps by a reverse associative scan: log-depth, not L sequential steps."""
+    L = rewards.shape[-1]
+    k = jnp.arange(L)
+    n = jnp.asarray(length)[..., None]
+    last = jnp.asarray(rewards + discount * jnp.asarray(bootstrap)[..., None], jnp.float32)
+    scale = jnp.where(k < n - 1, jnp.float32(discount), 0.0)  # Z_k = b_k + scale_k Z_{k+1}
+    offset = jnp.where(k < n - 1, rewards, jnp.where(k == n - 1, last, 0.0))
+
+    def then(later, earlier):  # the map of `earlier` applied after `later`'s
+        return earlier[0] * later[0], earlier[1] + earlier[0] * later[1]
+
+    _, z = jax.lax.associative_scan(then, (jnp.broadcast_to(scale, offset.shape), offset),
+                                    reverse=True, axis=offset.ndim - 1)
+    return jnp.where(k < n, z, 0.0)
 
 
 @struct.dataclass
@@ -100,17 +123,19 @@ def distance(x, y, kind: Distance = "euclidean"):
 
 
 def _pair_loss(params, discriminator, phi1, phi2, bins1, bins2, pos1, pos2, lambda1, lambda2,
-               dis):
+               dis, valid=None):
     w = discriminator.apply(params["discriminator"], phi1, phi2)
     y = pair_labels(bins1, bins2)
-    discrimination = jnp.mean((w - y) ** 2)
+    v = jnp.ones(y.shape, jnp.float32) if valid is None else valid.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(v), 1.0)
+    discrimination = jnp.sum(v * (w - y) ** 2) / n
     d = distance(phi1, phi2, dis)
-    both = (pos1 & pos2).astype(jnp.float32)
-    cross = (pos1 ^ pos2).astype(jnp.float32)
+    both = v * (pos1 & pos2)
+    cross = v * (pos1 ^ pos2)
     pull = jnp.sum(d * both) / jnp.maximum(jnp.sum(both), 1.0)
     push = jnp.sum(d * cross) / jnp.maximum(jnp.sum(cross), 1.0)
     total = discrimination + lambda1 * pull - lambda2 * push
-    acc = jnp.mean((w > 0.5) == (y > 0.5))
+    acc = jnp.sum(v * ((w > 0.5) == (y > 0.5))) / n
     return total, {"encoder/discrimination": discrimination, "encoder/pull": pull,
                    "encoder/push": push, "encoder/w_accuracy": acc}
 
@@ -156,10 +181,13 @@ def make_permuted_contrastive_loss(encoder, discriminator, lambda1: float, lambd
     half the encoder work, and returns the rows' embeddings too: (loss, (metrics, phi)).
     """
 
-    def loss(params, obs, act, perm, bins, pos):
+    def loss(params, obs, act, perm, bins, pos, valid=None):
+        """`valid` (optional, per row): pairs with an invalid member (a row not yet labelled)
+        are left out."""
         phi = encoder.apply(params["encoder"], obs, act)
+        pair_valid = None if valid is None else valid & valid[perm]
         total, metrics = _pair_loss(params, discriminator, phi, phi[perm], bins, bins[perm],
-                                    pos, pos[perm], lambda1, lambda2, dis)
+                                    pos, pos[perm], lambda1, lambda2, dis, pair_valid)
         return total, (metrics, phi)
 
     return loss

@@ -271,6 +271,12 @@ def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     sero = cfg.retrain.method == "sero"
     path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model) if source == "shipped"
             else pathlib.Path(source))
+    dropout_actor = checkpoint.shipped_dir(cfg.env, "sero", cfg.model)
+    if source == "shipped" and not path.exists() and not sero and dropout_actor.exists():
+        # Until SAC's pi_pre is shipped for this model, SeRO's (dropout off) stands in for it.
+        print(f"  no SAC pi_pre shipped for {cfg.env} on model {cfg.model} yet: using SeRO's "
+              f"dropout actor {dropout_actor}, dropout off", flush=True)
+        path = dropout_actor
     if source == "shipped" and not path.exists():
         actor = "SeRO's dropout actor" if sero else "SAC's actor"
         raise checkpoint.CheckpointError(

@@ -122,6 +122,12 @@ class RetrainConfig:
     from the shipped statistics by experiments/probe_retrain_inputs.py), so the same
     parameters act differently from pi_pre from the first update on. False updates it as in
     the training phase (sessions 1-6 did)."""
+    return_label: Literal["episode", "chunk"] = "episode"
+    """Z of Eq. 1's bins: "episode", the discounted return of the rest of the episode, written
+    into the buffer when the episode ends (bootstrapped with the label critic only at the time
+    limit; rows of running episodes take no part in Eq. 1 and 2 until then); "chunk", the
+    return within the collection chunk, bootstrapped where it ends (one step per chunk at
+    unroll_length 1)."""
     label_critic: Literal["pretrained", "current"] = "pretrained"
     """Which critic bootstraps the return labels Z of Eq. 1's bins: pi_pre's target critic,
     frozen (with pi_pre's action), or the one being retrained. The retrained critic learns the
@@ -424,7 +430,7 @@ def validate(c: Config) -> None:
     _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
              "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
              "sero (from retrain.sero); leave them at 0")
-    _require_choices(r, ("kl_where", "label_critic", "label_ood_value", "return_range",
+    _require_choices(r, ("kl_where", "return_label", "label_critic", "label_ood_value", "return_range",
                          "aux_reward_where", "distance", "pairs"), "retrain.")
     _require(s.kl_where == "in_distribution", "sac.kl_where",
              "is set by the trainer from retrain.kl_where; leave it at in_distribution")

@@ -140,6 +140,15 @@ class ReplayBuffer:
 
         return jax.tree.map(take, state.data)
 
+    def insert_rows(self, state: BufferState, steps: int, num_envs: int) -> jax.Array:
+        """(steps, num_envs) rows the next `add` of `shard_rows` of a (steps, num_envs) chunk
+        writes each transition to."""
+        per = num_envs // self.num_shards
+        env = jnp.arange(num_envs, dtype=jnp.int32)[None, :]
+        t = jnp.arange(steps, dtype=jnp.int32)[:, None]
+        local = (state.insert_index + t * per + env % per) % self.shard_capacity
+        return (env // per) * self.shard_capacity + local
+
     def can_sample(self, state: BufferState, min_size: int = 1) -> jax.Array:
         return state.size >= min_size
 

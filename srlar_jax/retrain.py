@@ -37,17 +37,35 @@ class AnchorSet:
 
 
 @struct.dataclass
+class PendingEpisodes:
+    """Each env's running episode, not yet labelled: its transitions' buffer rows and rewards."""
+
+    rows: jax.Array  # (num_envs, episode_length) int32
+    reward: jax.Array  # (num_envs, episode_length)
+    length: jax.Array  # (num_envs,) int32: steps taken in the episode so far
+
+    @classmethod
+    def empty(cls, num_envs: int, episode_length: int) -> "PendingEpisodes":
+        return cls(jnp.zeros((num_envs, episode_length), jnp.int32),
+                   jnp.zeros((num_envs, episode_length)), jnp.zeros(num_envs, jnp.int32))
+
+
+@struct.dataclass
 class RetrainState:
     encoder_params: dict  # {"encoder": phi, "discriminator": w}
     encoder_opt_state: optax.OptState
     return_range: abstraction.ReturnRange
     anchor_set: AnchorSet
     label_q_params: dict  # pi_pre's target critic, frozen: V(s') of the return labels
+    pending: PendingEpisodes  # retrain.return_label "episode": the episodes being collected
 
 
 class Retrainer(NamedTuple):
     init: Callable[[SACState, jax.Array], RetrainState]
     label_returns: Callable[[SACState, RetrainState, Transition], Transition]  # time-major chunk
+    # (sac_state, rstate, buffer state, time-major chunk, its buffer rows) -> (rstate, buffer
+    # state): return_label "episode", the chunk already in the buffer.
+    label_episodes: Callable
     observe_returns: Callable[[RetrainState, Transition], RetrainState]
     update: Callable  # (sac_state, retrain_state, batch, key) -> (sac_state, retrain_state, metrics)
     aux_rewards: Callable  # (sac_state, retrain_state, batch, obs, action, key) -> r_aux
@@ -89,19 +107,31 @@ def make_return_labeller(config: Config, sac: SAC) -> Callable:
     reward * sac.reward_scaling, so V is divided by that scale: a label is on the scale of the
     env's reward, like the anchor set's returns and the bins over both."""
     gamma = config.sac.discount
-    zero_ood = config.retrain.label_ood_value == "zero"
-    scale = config.sac.reward_scaling
+    value = make_label_value(config, sac)
 
     def label(policy_params, normalizer, target_q_params, trs: Transition) -> Transition:
-        o = sac.normalize(normalizer, trs.next_obs)
-        mean, _ = sac.actor.apply(policy_params, o)
-        v = jnp.min(sac.critic.apply(target_q_params, o, jnp.tanh(mean)), axis=-1) / scale
-        if zero_ood:
-            v = jnp.where(trs.ood > 0, 0.0, v)
+        v = value(policy_params, normalizer, target_q_params, trs)
         z = abstraction.returns_to_go(trs.reward, trs.termination, trs.truncation, v, gamma)
         return trs.replace(return_to_go=z)
 
     return label
+
+
+def make_label_value(config: Config, sac: SAC) -> Callable:
+    """`value(policy_params, normalizer, target_q_params, trs)`: V(s') of each transition's
+    true next state that return labels bootstrap with, min_i Q_target_i(s', tanh(mean pi(s')))
+    on the env's reward scale; 0 where s' is out of distribution if `retrain.label_ood_value`
+    is "zero"."""
+    zero_ood = config.retrain.label_ood_value == "zero"
+    scale = config.sac.reward_scaling
+
+    def value(policy_params, normalizer, target_q_params, trs: Transition):
+        o = sac.normalize(normalizer, trs.next_obs)
+        mean, _ = sac.actor.apply(policy_params, o)
+        v = jnp.min(sac.critic.apply(target_q_params, o, jnp.tanh(mean)), axis=-1) / scale
+        return jnp.where(trs.ood > 0, 0.0, v) if zero_ood else v
+
+    return value
 
 
 def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
@@ -119,16 +149,54 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         return sac.normalize(sac_state.normalizer, obs)
 
     label = make_return_labeller(config, sac)
+    value = make_label_value(config, sac)
     collect_anchor_set = make_anchor_collector(config, train_env, sac)
 
-    def label_returns(sac_state: SACState, rstate: RetrainState, trs: Transition) -> Transition:
-        """Z of a collected chunk, bootstrapped with pi_pre's frozen target critic (and pi_pre's
-        action and normaliser) or with the live ones (`retrain.label_critic`)."""
+    def label_critic(sac_state: SACState, rstate: RetrainState):
+        """(policy, normaliser, target critic) the labels bootstrap with: pi_pre's, frozen, or
+        the live ones (`retrain.label_critic`)."""
         if r.label_critic == "pretrained":
-            return label(sac_state.reference_policy_params, sac_state.reference_normalizer,
-                         rstate.label_q_params, trs)
-        return label(sac_state.policy_params, sac_state.normalizer, sac_state.target_q_params,
-                     trs)
+            return (sac_state.reference_policy_params, sac_state.reference_normalizer,
+                    rstate.label_q_params)
+        return sac_state.policy_params, sac_state.normalizer, sac_state.target_q_params
+
+    def label_returns(sac_state: SACState, rstate: RetrainState, trs: Transition) -> Transition:
+        """Z of a collected chunk ("chunk" labels), bootstrapped with the label critic."""
+        return label(*label_critic(sac_state, rstate), trs)
+
+    def label_episodes(sac_state: SACState, rstate: RetrainState, buf, trs: Transition, rows):
+        """"episode" labels: the chunk `trs` (T, num_envs), written unlabelled (NaN) at buffer
+        `rows` (T, num_envs), joins each env's running episode; every episode that ends in it
+        gets Z of each of its steps (`abstraction.episode_returns`, bootstrapped with the label
+        critic where the time limit cut it) written into its rows, and the running range sees
+        them. Returns (rstate, buffer state)."""
+        v = value(*label_critic(sac_state, rstate), trs)
+        capacity = buf.data.return_to_go.shape[0]
+        steps = jnp.arange(config.episode_length)
+
+        def one(carry, x):
+            pending, z_col, rng = carry
+            tr, row, v_next = x
+            n = pending.length
+            at = steps[None, :] == n[:, None]
+            pending = PendingEpisodes(jnp.where(at, row[:, None], pending.rows),
+                                      jnp.where(at, tr.reward[:, None], pending.reward), n + 1)
+            term, trunc = tr.termination > 0, tr.truncation > 0
+            done = term | trunc
+            z = abstraction.episode_returns(pending.reward, pending.length,
+                                            jnp.where(trunc & ~term, v_next, 0.0), config.sac.discount)
+            write = done[:, None] & (steps[None, :] < pending.length[:, None])
+            idx = jnp.where(write, pending.rows, capacity).reshape(-1)
+            z_col = z_col.at[idx].set(z.reshape(-1), mode="drop")
+            if r.return_range == "running":
+                rng = rng.update(z, write)
+            pending = pending.replace(length=jnp.where(done, 0, pending.length))
+            return (pending, z_col, rng), None
+
+        (pending, z_col, rng), _ = jax.lax.scan(
+            one, (rstate.pending, buf.data.return_to_go, rstate.return_range), (trs, rows, v))
+        buf = buf.replace(data=buf.data.replace(return_to_go=z_col))
+        return rstate.replace(pending=pending, return_range=rng), buf
 
     def init(sac_state: SACState, key) -> RetrainState:
         k_anchor, k_enc, k_disc = jax.random.split(key, 3)
@@ -139,7 +207,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
         # sac_state holds all of pi_pre's networks here, its critic included.
-        return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params)
+        return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params,
+                            PendingEpisodes.empty(config.num_envs, config.episode_length))
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
         if r.return_range == "anchor_set":  # fixed at the anchor set's range by init
@@ -147,23 +216,27 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         return rstate.replace(return_range=rstate.return_range.update(trs.return_to_go))
 
     def _pool_bins(rstate, batch):
-        """Bins of the anchor-sampling pool: the anchor set's rows, then the batch's."""
+        """(bins, labelled) of the anchor-sampling pool: the anchor set's rows, then the
+        batch's; rows of episodes still running (NaN labels) are not labelled (bin 0)."""
         rng, aset = rstate.return_range, rstate.anchor_set
-        return abstraction.bin_index(jnp.concatenate([aset.return_to_go, batch.return_to_go]),
-                                     rng.r_min, rng.r_max, K)
+        z = jnp.concatenate([aset.return_to_go, batch.return_to_go])
+        labelled = jnp.isfinite(z)
+        bins = abstraction.bin_index(jnp.where(labelled, z, 0.0), rng.r_min, rng.r_max, K)
+        return jnp.where(labelled, bins, 0), labelled
 
-    def aux_of(sac_state, rstate, params, batch, pool_bins, phi, key):
+    def aux_of(sac_state, rstate, params, batch, pool, phi, key):
         """Eq. 2 for the embeddings `phi` (B', D), with anchors drawn from the anchor set and
-        `batch` (a replay batch), whose bins are `pool_bins` (`_pool_bins`): (r_aux (B',), the
-        anchors)."""
+        `batch` (a replay batch), whose (bins, labelled) are `pool` (`_pool_bins`): (r_aux
+        (B',), the anchors)."""
         aset = rstate.anchor_set
+        pool_bins, labelled = pool
         pool_obs = jnp.concatenate([aset.obs, batch.obs])
         pool_act = jnp.concatenate([aset.action, batch.action])
         # B+ from the anchor set and the batch, B- from the batch (replay) rows only: the
         # anchor set is pi_pre upright, not the low-return OOD data B- stands for.
         from_replay = jnp.arange(pool_bins.shape[0]) >= aset.obs.shape[0]
-        anchors = aux_reward.sample_anchors(key, pool_bins, jnp.ones_like(pool_bins, bool),
-                                            K, P, N, negative_valid=from_replay)
+        anchors = aux_reward.sample_anchors(key, pool_bins, labelled, K, P, N,
+                                            negative_valid=from_replay)
         idx = jnp.concatenate([anchors.positive.reshape(-1), anchors.negative])
         phi_anchor = encoder.apply(params["encoder"], normalize(sac_state, pool_obs[idx]),
                                    pool_act[idx])
@@ -195,7 +268,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
             params, rng, aset = rstate.encoder_params, rstate.return_range, rstate.anchor_set
             b = batch.obs.shape[0]
-            pool_bins = _pool_bins(rstate, batch)
+            pool = _pool_bins(rstate, batch)
+            pool_bins, labelled = pool
 
             # The scope names the step's kernels in a profile (experiments/trace_chunk.py).
             with jax.named_scope("encoder_update" if train_encoder else "encoder_forward"):
@@ -208,13 +282,15 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                     e_obs = normalize(sac_state, jnp.concatenate([batch.obs, aset.obs[rows]]))
                     e_act = jnp.concatenate([batch.action, aset.action[rows]])
                     e_bins = jnp.concatenate([pool_bins[-b:], pool_bins[rows]])
+                    e_valid = jnp.concatenate([labelled[-b:], labelled[rows]])
                     e_pos = abstraction.is_positive(e_bins, K, P)
                     # retrain.pairs: row i with row i + b//2 (abstraction.pairing), or a
                     # shuffle; k_pair is drawn either way, so the other keys stay the same.
                     perm = (abstraction.pairing(2 * b) if r.pairs == "rotation"
                             else jax.random.permutation(k_pair, 2 * b))
                     (enc_loss, (enc_m, e_phi)), grads = jax.value_and_grad(
-                        contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos)
+                        contrastive_loss, has_aux=True)(params, e_obs, e_act, perm, e_bins, e_pos,
+                                                        e_valid)
                     phi = e_phi[:b]
                     updates, opt_state = opt.update(grads, rstate.encoder_opt_state)
                     rstate = rstate.replace(encoder_params=optax.apply_updates(params, updates),
@@ -227,14 +303,17 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
 
             # r_aux from the encoder before this step (`params`).
             with jax.named_scope("aux_reward"):
-                r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool_bins, phi=phi,
+                r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool, phi=phi,
                                         key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
                 "retrain/aux_reward": jnp.mean(r_aux),
                 "retrain/aux_reward_applied": jnp.mean(applies * r_aux),
-                "retrain/positive_fraction": jnp.mean(abstraction.is_positive(pool_bins[-b:], K, P)),
+                "retrain/positive_fraction": jnp.sum(
+                    abstraction.is_positive(pool_bins[-b:], K, P) & labelled[-b:])
+                / jnp.maximum(jnp.sum(labelled[-b:]), 1),
+                "retrain/labelled_fraction": jnp.mean(labelled[-b:]),
                 # Batches whose B+ and B- both held candidates (r_aux is 0 elsewhere).
                 "retrain/aux_reward_defined": aux_reward.defined(anchors).astype(jnp.float32),
                 # The running range the K bins split, and B+'s lower edge: one extreme
@@ -253,5 +332,5 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
-    return Retrainer(init, label_returns, observe_returns, update, aux_rewards, encoder,
-                     discriminator)
+    return Retrainer(init, label_returns, label_episodes, observe_returns, update, aux_rewards,
+                     encoder, discriminator)

@@ -230,13 +230,20 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         elif use_sero and prefill is not True:  # traced: the chunk program's flag
             sstate = jax.lax.cond(prefill, lambda: sstate,
                                   lambda: sero.observe(sstate, sac_state, trs.obs, key))
-        if label_returns:
+        episode_labels = label_returns and config.retrain.return_label == "episode"
+        if episode_labels:  # labelled when each episode ends, after the insert
+            chunk, rows = trs, buffer.insert_rows(buf, config.unroll_length, n_envs)
+            trs = trs.replace(return_to_go=jnp.full_like(trs.return_to_go, jnp.nan))
+        elif label_returns:
             trs = retrainer.label_returns(sac_state, rstate, trs)
             rstate = retrainer.observe_returns(rstate, trs)
-        trs = shard_data(replay.shard_rows(trs, shards))
+        rows_of = shard_data(replay.shard_rows(trs, shards))
         if config.sac.normalize_observations and not (recover and config.retrain.freeze_normalizer):
-            sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(trs.obs))
-        return sac_state, rstate, sstate, buffer.add(buf, trs)
+            sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(rows_of.obs))
+        buf = buffer.add(buf, rows_of)
+        if episode_labels:
+            rstate, buf = retrainer.label_episodes(sac_state, rstate, buf, chunk, rows)
+        return sac_state, rstate, sstate, buf
 
     def sgd_step(carry, xs, train_encoder=True):
         (sac_state, rstate), (batch, key) = carry, xs

@@ -196,3 +196,28 @@ def test_pairing_of_iid_halves_gives_a_shuffles_pairs():
     assert abs(np.mean(shuffled) - 6.5) < 4 * np.std(shuffled) / np.sqrt(1000)
     # The halves matter: pairing row i with row i + b (always across) would give 11.
     assert abs(np.mean((rows - np.roll(rows, b, axis=1)) ** 2) - 11.0) < 0.1
+
+
+def _loop_episode_returns(r, n, boot, gamma):
+    z = np.zeros_like(r)
+    for e in range(r.shape[0]):
+        g = boot[e]
+        for k in reversed(range(n[e])):
+            g = r[e, k] + gamma * g
+            z[e, k] = g
+    return z
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.99])
+def test_episode_returns_match_a_python_loop(gamma):
+    rng = np.random.default_rng(0)
+    L = 1000
+    r = rng.normal(1.0, 2.0, (5, L)).astype(np.float32)
+    n = np.array([1, 7, 500, 999, 1000])
+    boot = np.array([0.0, 3.0, -2.0, 0.0, 40.0], np.float32)
+    r[1, 7:] = 1e6  # beyond an episode's length: ignored
+    got = np.asarray(abstraction.episode_returns(jnp.asarray(r), jnp.asarray(n), jnp.asarray(boot),
+                                                 gamma))
+    want = _loop_episode_returns(r.astype(np.float64), n, boot.astype(np.float64), gamma)
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-3)
+    assert np.all(got[1, 7:] == 0)

@@ -13,7 +13,7 @@ from srlar_jax import config as config_lib
 
 FOUR = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
         "PYTHONUNBUFFERED": "1"}
-TINY = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "8",
+TINY = ["--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "8",
         "--total-env-steps", "600", "--min-replay-size", "64", "--num-evals", "3",
         "--episode-length", "30", "--num-eval-envs", "4", "--batch-size", "32",
         "--buffer-size", "4000"]
@@ -32,14 +32,14 @@ def _cli(*args, timeout=900):
 def test_config_refuses_a_device_count_that_does_not_divide_the_batches():
     with pytest.raises(config_lib.ConfigError, match="'num_envs'.*3 devices"):
         config_lib.preset("hopper", "demo", num_envs=16, devices=3, num_eval_envs=3,
-                          batch_size=255, buffer_size=19998)
+                          batch_size=255, buffer_size=19998, protocol="fast")
     with pytest.raises(config_lib.ConfigError, match="'batch_size'"):
-        config_lib.preset("hopper", "demo", devices=4, batch_size=250)
+        config_lib.preset("hopper", "demo", devices=4, batch_size=250, protocol="fast")
     with pytest.raises(config_lib.ConfigError, match="'seed_devices'"):
-        config_lib.preset("hopper", "demo", devices=4, seed_devices=3)
+        config_lib.preset("hopper", "demo", devices=4, seed_devices=3, protocol="fast")
     with pytest.raises(config_lib.ConfigError, match="'seed_devices'.*num_seeds"):
-        config_lib.preset("hopper", "demo", devices=4, seed_devices=2, num_seeds=3)
-    assert config_lib.preset("hopper", "demo", devices=4, seed_devices=2, num_seeds=2).data_shards == 2
+        config_lib.preset("hopper", "demo", devices=4, seed_devices=2, num_seeds=3, protocol="fast")
+    assert config_lib.preset("hopper", "demo", devices=4, seed_devices=2, num_seeds=2, protocol="fast").data_shards == 2
 
 
 def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
@@ -78,7 +78,7 @@ def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
         # 2. A trainer over a (seeds 2) x (data 2) mesh: two chunks, one trace, replicas equal.
         cfg = C.preset("hopper", "demo", "train", num_envs=8, total_env_steps=600, batch_size=32,
                        buffer_size=4000, min_replay_size=64, num_evals=3, num_eval_envs=4,
-                       num_seeds=2, episode_length=30, devices=4, seed_devices=2)
+                       num_seeds=2, episode_length=30, devices=4, seed_devices=2, protocol="fast")
         trainer = train.make_trainer(cfg, mesh=parallel.make_mesh(cfg))
         start, chunk = train.compiled_seed_functions(trainer)
         rs, _ = chunk(start(train.seed_keys(cfg)), train.prefill_flag(trainer, True))

@@ -8,33 +8,44 @@ from srlar_jax import checkpoint, envs
 from srlar_jax.sac import SACConfig, make_sac
 
 
-def _sizes(name):
-    env = envs.make(name, "train")
+def _sizes(name, model="brax"):
+    env = envs.make(name, "train", model=model)
     return env, env.observation_size, env.action_size
 
 
-@pytest.mark.parametrize("name", envs.TASKS)
-def test_shipped_policy_loads_with_its_metadata(name):
-    env, obs, act = _sizes(name)
-    tree, meta = checkpoint.load_pretrained(name, obs, act, SACConfig())
+def _shipped(method):
+    return [(t, m) for m in envs.MODELS for t in envs.TASKS
+            if checkpoint.shipped_dir(t, method, m).exists()]
+
+
+@pytest.mark.parametrize("name,model", _shipped("srlar"))
+def test_shipped_policy_loads_with_its_metadata(name, model):
+    env, obs, act = _sizes(name, model)
+    tree, meta = checkpoint.load_pretrained(name, obs, act, SACConfig(), model=model)
     assert meta["env"] == name and meta["phase"] == "train"
+    assert checkpoint.pretrained_model(meta) == model
     assert {"command", "env_steps", "eval/return", "device_kind"} <= set(meta)
     assert np.all(np.isfinite(jax.tree.leaves(tree)[0]))
 
 
-@pytest.mark.parametrize("name", [t for t in envs.TASKS
-                                  if checkpoint.shipped_dir(t, "sero").exists()])
-def test_shipped_sero_policy_loads_with_its_variance_map(name):
-    # SeRO's dropout pi_pre of each task shipped (`<env>-sero`): its networks fit the default
-    # SAC, and its variance map m_j was recorded over the training iterations (no stale-map
-    # warning), one positive entry per last hidden unit.
+def test_every_task_ships_its_brax_policies():
+    assert _shipped("srlar") >= [(t, "brax") for t in envs.TASKS]
+    assert set(_shipped("sero")) >= {(t, "brax") for t in envs.TASKS} | {("ant", "sero")}
+
+
+@pytest.mark.parametrize("name,model", _shipped("sero"))
+def test_shipped_sero_policy_loads_with_its_variance_map(name, model):
+    # SeRO's dropout pi_pre of each task shipped (`<model>/<env>-sero`): its networks fit the
+    # default SAC, and its variance map m_j was recorded over the training iterations (no
+    # stale-map warning), one positive entry per last hidden unit.
     import json
     import warnings
 
-    env, obs, act = _sizes(name)
-    path = checkpoint.shipped_dir(name, "sero")
+    env, obs, act = _sizes(name, model)
+    path = checkpoint.shipped_dir(name, "sero", model)
     tree, meta = checkpoint.load_pretrained_dir(path, name, obs, act, SACConfig())
     assert meta["method"] == "sero" and meta["phase"] == "train"
+    assert checkpoint.pretrained_model(meta) == model
     assert np.all(np.isfinite(jax.tree.leaves(tree)[0]))
     with warnings.catch_warnings():
         warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
@@ -46,18 +57,20 @@ def test_shipped_sero_policy_loads_with_its_variance_map(name):
 def test_shipped_policy_of_other_widths_is_refused():
     env, obs, act = _sizes("ant")
     with pytest.raises(checkpoint.CheckpointError, match="config expects"):
-        checkpoint.load_pretrained("ant", obs, act, SACConfig(policy_hidden=(64, 64)))
-    with pytest.raises(checkpoint.CheckpointError, match="shipped: ant"):
+        checkpoint.load_pretrained("ant", obs, act, SACConfig(policy_hidden=(64, 64)),
+                                   model="brax")
+    with pytest.raises(checkpoint.CheckpointError, match="shipped: brax/ant, brax/ant-sero"):
         checkpoint.load_pretrained("humanoid", obs, act, SACConfig())
     with pytest.raises(checkpoint.CheckpointError, match="policy of env 'hopper', not 'ant'"):
-        checkpoint.load_pretrained_dir(checkpoint.PRETRAINED / "hopper", "ant", obs, act, SACConfig())
+        checkpoint.load_pretrained_dir(checkpoint.shipped_dir("hopper", model="brax"), "ant",
+                                       obs, act, SACConfig())
 
 
 def test_pretrained_ant_walks_forward_on_the_cpu():
     # Independent of the GPU run that made it: 150 steps of the deterministic policy in the
     # normal env, on this machine.
     env, obs, act = _sizes("ant")
-    tree, meta = checkpoint.load_pretrained("ant", obs, act, SACConfig())
+    tree, meta = checkpoint.load_pretrained("ant", obs, act, SACConfig(), model="brax")
     sac = make_sac(obs, act, SACConfig())
 
     @jax.jit
@@ -80,10 +93,10 @@ def test_pretrained_ant_walks_forward_on_the_cpu():
 def test_warm_start_loads_the_networks_into_every_seed():
     from srlar_jax import config as config_lib, train
 
-    cfg = config_lib.preset("hopper", "demo", num_envs=2, min_replay_size=4, num_seeds=2,
-                            sac=SACConfig())
+    cfg = config_lib.preset("hopper", "demo", protocol="fast", num_envs=2, min_replay_size=4,
+                            num_seeds=2, sac=SACConfig())
     env, obs, act = _sizes("hopper")
-    tree, _ = checkpoint.load_pretrained("hopper", obs, act, cfg.sac)
+    tree, _ = checkpoint.load_pretrained("hopper", obs, act, cfg.sac, model="brax")
     trainer = train.make_trainer(cfg, tree)
     rs = jax.jit(jax.vmap(trainer.init))(train.seed_keys(cfg))
     for i in range(2):
@@ -99,7 +112,8 @@ def test_cli_refuses_a_warm_start_that_does_not_fit(tmp_path):
 
     run = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "srlar_jax.train", "--env", "ant", "--phase", "train",
-                        "--size", "demo", "--init-from", "shipped", "--run-dir", str(run)],
+                        "--size", "demo", "--model", "brax", "--init-from", "shipped",
+                        "--run-dir", str(run)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stderr
     assert "config expects" in r.stderr and "checkpoint has shape" in r.stderr

@@ -155,3 +155,17 @@ def test_reshard_keeps_the_newest_rows_in_age_order(old, new, adds):
     nxt = b.add(moved, {"obs": jnp.zeros((new, 3)), "flag": jnp.full((new,), 999, jnp.int32)})
     assert int(nxt.size) == min(int(moved.size) + new, cap)
     assert np.all(np.asarray(nxt.data["flag"]).reshape(new, -1)[:, int(moved.insert_index)] == 999)
+
+
+@pytest.mark.parametrize("shards", [1, 2])
+def test_insert_rows_name_where_add_writes_each_transition(shards):
+    from srlar_jax.replay import ReplayBuffer, shard_rows
+
+    buf = ReplayBuffer(12, shards)
+    state = buf.init({"x": jnp.zeros(())})
+    for start in range(3):  # a wrap around the ring on the last insert
+        chunk = {"x": jnp.arange(2 * 4, dtype=jnp.float32).reshape(2, 4) + 100 * start}
+        rows = buf.insert_rows(state, 2, 4)
+        state = buf.add(state, shard_rows(chunk, shards))
+        np.testing.assert_array_equal(np.asarray(state.data["x"])[np.asarray(rows)],
+                                      np.asarray(chunk["x"]))

@@ -23,7 +23,8 @@ def _tiny(method):
         retrain=config_lib.RetrainConfig(method=method, num_bins=4, num_positive_bins=1,
                                          anchors_per_bin=4, embed_dim=8, encoder_hidden=(16,),
                                          discriminator_hidden=(8,), anchor_envs=4,
-                                         anchor_steps=16))
+                                         anchor_steps=16, load_critic=method != "sero",
+                                         reset_temperature=method == "sero"), model="brax")
 
 
 def _pi_pre(cfg):
@@ -79,14 +80,16 @@ def test_each_method_runs_and_logs_the_recovery_metrics(runs, method):
     if r.uses_aux_reward:
         assert np.all(m["retrain/aux_reward"] >= 0)
         assert np.all(m["retrain/aux_reward"] <= r.max_aux_reward)
-        # Every stored transition carries its return label; the range covers anchors and data.
-        # With retrain.label_ood_value "zero" (default) a chunk that stays out of distribution
-        # (reward 0, no bootstrap) is labelled 0; any in-distribution next state gives a label.
+        # The transitions of finished episodes carry their return labels, those of the
+        # episodes still running none yet (NaN); the range covers anchors and labels. An
+        # episode that stays out of distribution (reward 0) is labelled 0.
         z = rs.buffer.data.return_to_go[: int(rs.buffer.size)]
         ood_next = rs.buffer.data.ood[: int(rs.buffer.size)] > 0
-        assert np.all(z == 0) if ood_next.all() else np.any(z != 0)
+        done = np.isfinite(z)
+        assert done.any() and not done.all()
+        assert np.all(z[done] == 0) if ood_next[done].all() else np.any(z[done] != 0)
         rng = rs.retrain.return_range
-        assert rng.r_min <= z.min() and z.max() <= rng.r_max
+        assert rng.r_min <= z[done].min() and z[done].max() <= rng.r_max
         # The logged range is a chunk mean of the running extremes, so it lies inside the
         # final one and never narrows from chunk to chunk; B+'s edge is (K - P) / K up it.
         lo, hi, edge = m["retrain/return_min"], m["retrain/return_max"], m["retrain/positive_edge"]
@@ -165,6 +168,78 @@ def _srlar_parts(reward_scaling=1.0, **retrain_fields):
                               sac=dataclasses.replace(cfg.sac, reward_scaling=reward_scaling))
     env = envs.make(cfg.env, "train", cfg.episode_length)
     return cfg, env, make_sac(env.observation_size, env.action_size, cfg.sac)
+
+
+def test_episode_labels_match_a_loop_over_episodes():
+    # "episode" labels through the chunks of a run: episodes that end mid-chunk, at the time
+    # limit (bootstrapped with the label critic's V of the last next state) and by a
+    # termination (e.g. re-flipping after a return: no bootstrap), and episodes that span
+    # several chunks; rows of episodes still running stay unlabelled (NaN).
+    from srlar_jax import replay, retrain
+
+    cfg, env, sac = _srlar_parts(label_ood_value="critic")
+    cfg = dataclasses.replace(cfg, num_envs=3, episode_length=6)
+    retrainer = retrain.make_retrainer(cfg, env, sac, retrain.AnchorSet(
+        jnp.zeros((3, env.observation_size)), jnp.zeros((3, env.action_size)),
+        jnp.asarray([0.0, 1.0, 2.0])))
+    sac_state = sac.init(jax.random.PRNGKey(0))
+    rstate = retrainer.init(sac_state, jax.random.PRNGKey(1))
+    buffer = replay.ReplayBuffer(64)
+    example = jax.tree.map(lambda x: x[0, 0], _synthetic_chunk(env, 1, 1, 0, {}))
+    buf = buffer.init(example)
+    T, chunks = 2, 6
+    # env 0: time limit at 6 steps; env 1: terminates at steps 3 and 5 of its episodes; env 2:
+    # terminates after 1 step, then runs to the limit.
+    ends = {(0, 5): "trunc", (0, 11): "trunc", (1, 2): "term", (1, 7): "term",
+            (2, 0): "term", (2, 6): "trunc"}
+    label = jax.jit(retrainer.label_episodes)
+    all_trs = []
+    for c in range(chunks):
+        trs = _synthetic_chunk(env, T, 3, c, ends)
+        rows = buffer.insert_rows(buf, T, 3)
+        buf = buffer.add(buf, replay.shard_rows(
+            trs.replace(return_to_go=jnp.full_like(trs.return_to_go, jnp.nan)), 1))
+        rstate, buf = label(sac_state, rstate, buf, trs, rows)
+        all_trs.append(trs)
+    trs = jax.tree.map(lambda *x: np.concatenate(x), *all_trs)  # (12, 3)
+    v = np.asarray(retrain.make_label_value(cfg, sac)(
+        sac_state.reference_policy_params, sac_state.reference_normalizer,
+        rstate.label_q_params, jax.tree.map(jnp.asarray, trs)))
+    got = np.asarray(buf.data.return_to_go)[: T * chunks * 3].reshape(T * chunks, 3)
+    gamma = cfg.sac.discount
+    for e in range(3):
+        start = 0
+        for t in range(T * chunks):
+            if trs.termination[t, e] or trs.truncation[t, e]:
+                g = 0.0 if trs.termination[t, e] else v[t, e]
+                for k in range(t, start - 1, -1):
+                    g = trs.reward[k, e] + gamma * g
+                    np.testing.assert_allclose(got[k, e], g, rtol=1e-5, atol=1e-5)
+                start = t + 1
+        assert np.all(np.isnan(got[start:, e])), e  # the running episode: not yet labelled
+    assert np.isnan(got).any() and np.isfinite(got).sum() > 20
+    np.testing.assert_allclose(float(rstate.return_range.r_max),
+                               max(2.0, np.nanmax(got)), rtol=1e-6)
+
+
+def _synthetic_chunk(env, steps, n_envs, chunk, ends):
+    """A (steps, n_envs) chunk of transitions with rewards 1..; `ends` maps (env, global step)
+    to "term" or "trunc"."""
+    k = jax.random.PRNGKey(chunk)
+    term = np.zeros((steps, n_envs), np.float32)
+    trunc = np.zeros((steps, n_envs), np.float32)
+    for (e, t), kind in ends.items():
+        if chunk * steps <= t < (chunk + 1) * steps:
+            (term if kind == "term" else trunc)[t - chunk * steps, e] = 1.0
+    reward = 1.0 + np.arange(steps * n_envs, dtype=np.float32).reshape(steps, n_envs) / 7 + chunk
+    z = jnp.zeros((steps, n_envs))
+    return Transition(obs=jax.random.normal(k, (steps, n_envs, env.observation_size)),
+                      action=jnp.zeros((steps, n_envs, env.action_size)),
+                      reward=jnp.asarray(reward),
+                      next_obs=jax.random.normal(jax.random.fold_in(k, 1),
+                                                 (steps, n_envs, env.observation_size)),
+                      termination=jnp.asarray(term), truncation=jnp.asarray(trunc), ood=z,
+                      return_to_go=z, uncertainty=z, obs_ood=z)
 
 
 @pytest.mark.parametrize("return_range", ["running", "anchor_set"])
@@ -331,6 +406,35 @@ def test_reset_temperature_starts_at_init_alpha(reset):
     np.testing.assert_allclose(np.exp(float(rs.sac.log_alpha)), expected, rtol=1e-6)
     # The rest of pi_pre is loaded either way.
     jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
+
+
+@pytest.mark.parametrize("method", ["srlar", "sac", "sero"])
+def test_paper_start_loads_pi_pres_actor_only(method):
+    # SeRO's retraining start (RetrainConfig's defaults, the paper protocol): pi_pre's actor,
+    # a fresh critic, alpha = init_alpha (1); the return labels still bootstrap with pi_pre's
+    # target critic.
+    cfg = _tiny(method)
+    cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(
+        cfg.retrain, load_critic=False, reset_temperature=True))
+    pre = {**_pi_pre(cfg), "log_alpha": np.log(np.float32(0.05))}
+    rs = jax.jit(train.make_trainer(cfg, pre).init)(jax.random.PRNGKey(0))
+    jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
+    jax.tree.map(np.testing.assert_array_equal, rs.sac.reference_policy_params,
+                 pre["policy_params"])
+    assert float(np.exp(rs.sac.log_alpha)) == pytest.approx(cfg.sac.init_alpha)
+    assert any(np.abs(np.asarray(fresh) - np.asarray(loaded)).max() > 0 for fresh, loaded in
+               zip(jax.tree.leaves(rs.sac.q_params), jax.tree.leaves(pre["q_params"])))
+    if method == "srlar":
+        jax.tree.map(np.testing.assert_array_equal, rs.retrain.label_q_params,
+                     pre["target_q_params"])
+
+
+def test_fast_preset_keeps_pi_pres_critic_and_temperature_but_not_for_sero():
+    for method, start in [("srlar", (True, False)), ("sac", (True, False)), ("sero", (False, True))]:
+        r = config_lib.preset("hopper", "demo", "recover", protocol="fast", method=method).retrain
+        assert (r.load_critic, r.reset_temperature) == start, method
+        r = config_lib.preset("ant", "full", "recover", protocol="paper", method=method).retrain
+        assert (r.load_critic, r.reset_temperature) == (False, True), method
 
 
 def _srlar_step_inputs(seed, **retrain_fields):

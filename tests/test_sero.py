@@ -117,13 +117,13 @@ def test_sac_update_consolidates_towards_the_frozen_policy_where_certain():
 
 
 def test_sero_config_is_validated_and_preset_per_task():
-    assert config_lib.preset("halfcheetah", "demo").retrain.sero.aux_coef == 3.0
-    assert config_lib.preset("walker2d", "demo").retrain.sero.consol_coef == 0.3
+    assert config_lib.preset("halfcheetah", "demo", protocol="fast").retrain.sero.aux_coef == 3.0
+    assert config_lib.preset("walker2d", "demo", protocol="fast").retrain.sero.consol_coef == 0.3
     with pytest.raises(config_lib.ConfigError, match="'retrain.sero.dropout'"):
         config_lib.preset("ant", "demo", retrain=config_lib.RetrainConfig(
-            sero=SeroConfig(dropout=1.0)))
+            sero=SeroConfig(dropout=1.0)), protocol="fast")
     with pytest.raises(config_lib.ConfigError, match="'sac.actor_dropout'"):
-        config_lib.preset("ant", "demo", sac=SACConfig(actor_dropout=0.1))
+        config_lib.preset("ant", "demo", sac=SACConfig(actor_dropout=0.1), protocol="fast")
 
 
 def test_training_phase_records_the_variance_map_and_retraining_needs_it():
@@ -132,7 +132,7 @@ def test_training_phase_records_the_variance_map_and_retraining_needs_it():
         episode_length=30, unroll_length=2, grad_updates_per_iteration=1, batch_size=16,
         buffer_size=256, min_replay_size=32, num_evals=1, num_eval_envs=2,
         sac=SACConfig(policy_hidden=(16, 16), critic_hidden=(16,)),
-        retrain=config_lib.RetrainConfig(method="sero", sero=SeroConfig(num_passes=8)))
+        retrain=config_lib.RetrainConfig(method="sero", sero=SeroConfig(num_passes=8)), model="brax")
     # The prefill (random actions, fresh networks, an unsettled normaliser) leaves m_j alone.
     prefilled = jax.device_get(jax.jit(train.make_trainer(cfg).init)(jax.random.PRNGKey(0)))
     np.testing.assert_array_equal(prefilled.sero.variance_max,

@@ -19,7 +19,7 @@ TINY = config_lib.Config(
     env="hopper", phase="train", num_envs=4, num_seeds=2, total_env_steps=4 * 2 * 24 + 64,
     episode_length=40, unroll_length=2, grad_updates_per_iteration=2, batch_size=32,
     buffer_size=512, min_replay_size=64, num_evals=2, num_eval_envs=2,
-    sac=SACConfig(policy_hidden=(16,), critic_hidden=(16,)))
+    sac=SACConfig(policy_hidden=(16,), critic_hidden=(16,)), model="brax")
 
 
 @pytest.fixture(scope="module")
@@ -133,20 +133,41 @@ def test_metrics_are_finite_and_counted(runs):
     ("min_replay_size", -1), ("total_env_steps", 0)])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'{field}'"):
-        dataclasses.replace(config_lib.preset("hopper", "demo"), **{field: value})
+        dataclasses.replace(config_lib.preset("hopper", "demo", protocol="fast"), **{field: value})
 
 
 @pytest.mark.parametrize("field,value", [("learning_rate", 0.0), ("learning_rate", -1e-3),
                                          ("discount", 1.5), ("tau", 0.0)])
 def test_invalid_sac_config_names_the_field(field, value):
     with pytest.raises(config_lib.ConfigError, match=f"'sac.{field}'"):
-        config_lib.preset("hopper", "demo", sac=SACConfig(**{field: value}))
+        config_lib.preset("hopper", "demo", sac=SACConfig(**{field: value}), protocol="fast")
 
 
 def test_presets_pick_size_from_devices():
     assert config_lib.detect_size() == ("demo" if jax.default_backend() == "cpu" else "full")
-    demo = config_lib.preset("ant", "demo")
-    assert demo.num_envs < config_lib.preset("ant", "full").num_envs
+    demo = config_lib.preset("ant", "demo", protocol="fast")
+    assert demo.num_envs < config_lib.preset("ant", "full", protocol="fast").num_envs
+
+
+@pytest.mark.parametrize("size", ["full", "demo"])
+@pytest.mark.parametrize("phase", ["train", "recover"])
+def test_paper_protocol_is_seros_scripts(size, phase):
+    # One update of batch 256 per env step, a 10k (demo: 1k) uniform random warm-up without
+    # action hold, alpha lr 3e-5, no normaliser, SeRO's model, the actor-only retraining start.
+    cfg = config_lib.preset("ant", size, phase)
+    assert cfg.grad_updates_per_iteration == cfg.num_envs * cfg.unroll_length
+    assert cfg.batch_size == 256 and cfg.prefill_action_repeat == 1
+    assert (cfg.sac.learning_rate, cfg.sac.alpha_learning_rate, cfg.sac.discount,
+            cfg.sac.tau, cfg.sac.init_alpha) == (3e-4, 3e-5, 0.99, 0.005, 1.0)
+    assert not cfg.sac.normalize_observations
+    assert (cfg.retrain.load_critic, cfg.retrain.reset_temperature) == (False, True)
+    assert cfg.model == "sero"
+    if size == "full":
+        assert (cfg.total_env_steps, cfg.buffer_size, cfg.min_replay_size) == (10**6, 10**6, 10**4)
+        assert cfg.prefill_iterations * cfg.steps_per_iteration == 10**4
+        assert cfg.episode_length == 1000
+    with pytest.raises(config_lib.ConfigError, match="'protocol'"):
+        config_lib.preset("ant", size, phase, protocol="slow")
 
 
 def test_full_planar_training_phase_takes_one_update_per_4_env_steps():
@@ -155,16 +176,16 @@ def test_full_planar_training_phase_takes_one_update_per_4_env_steps():
     def updates_per_env_step(cfg):
         return cfg.grad_updates_per_iteration / (cfg.num_envs * cfg.unroll_length)
 
-    train_cfg = config_lib.preset("hopper", "full", "train")
+    train_cfg = config_lib.preset("hopper", "full", "train", protocol="fast")
     assert updates_per_env_step(train_cfg) == 1 / 4
     assert (train_cfg.num_envs, train_cfg.batch_size) == (128, 256)
-    recover = config_lib.preset("hopper", "full", "recover")
+    recover = config_lib.preset("hopper", "full", "recover", protocol="fast")
     assert (recover.num_envs, recover.batch_size, recover.grad_updates_per_iteration) == \
         (2048, 4096, 8)
-    walker = config_lib.preset("walker2d", "full", "train")
+    walker = config_lib.preset("walker2d", "full", "train", protocol="fast")
     assert updates_per_env_step(walker) == 1 / 4
-    assert config_lib.preset("walker2d", "full", "recover").num_envs == 2048
-    ant = config_lib.preset("ant", "full", "train")
+    assert config_lib.preset("walker2d", "full", "recover", protocol="fast").num_envs == 2048
+    ant = config_lib.preset("ant", "full", "train", protocol="fast")
     assert updates_per_env_step(ant) == 8 / 1024
 
 
@@ -188,13 +209,13 @@ def test_cli_rejects_bad_input(tmp_path):
     assert not (tmp_path / "x").exists()  # nothing written for a refused config
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("results")
-    r = _cli("--env", "hopper", "--size", "demo", "--run-dir", str(tmp_path / "full"))
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--run-dir", str(tmp_path / "full"))
     assert r.returncode == 2 and "--overwrite" in r.stderr
     assert (tmp_path / "full" / "keep.txt").read_text() == "results"
-    r = _cli("--env", "hopper", "--size", "demo", "--compile-cache",
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--compile-cache",
              str(tmp_path / "full" / "keep.txt" / "xla"), "--run-dir", str(tmp_path / "y"))
     assert r.returncode == 2 and "--compile-cache" in r.stderr and not (tmp_path / "y").exists()
-    r = _cli("--env", "hopper", "--size", "demo", "--policy-every", "-1", "--run-dir",
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--policy-every", "-1", "--run-dir",
              str(tmp_path / "z"))
     assert r.returncode == 2 and "--policy-every must be >= 0" in r.stderr
     assert not (tmp_path / "z").exists()
@@ -226,7 +247,7 @@ def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
 # The CLI tests' training run: hopper at the demo size, 4 envs, 48 iterations a chunk. The
 # chunk's program depends on the iterations a chunk, so the runs below keep 48 (6 chunks of
 # 1200 env steps, or 2 of 448) and compile it once, into the session's compilation cache.
-CLI_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+CLI_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "4",
            "--min-replay-size", "64", "--episode-length", "30", "--num-eval-envs", "2",
            "--batch-size", "32"]
 TWO_CHUNKS = ["--total-env-steps", "448", "--num-evals", "2"]
@@ -236,7 +257,7 @@ def _cli_config(total_env_steps, num_evals):
     """The Config the CLI builds from CLI_RUN with these two flags."""
     return config_lib.preset("hopper", "demo", phase="train", num_envs=4, min_replay_size=64,
                              episode_length=30, num_eval_envs=2, batch_size=32,
-                             total_env_steps=total_env_steps, num_evals=num_evals)
+                             total_env_steps=total_env_steps, num_evals=num_evals, protocol="fast")
 
 
 def test_cli_tiny_run_writes_its_run_directory(tmp_path):
@@ -297,7 +318,7 @@ def test_compile_cache_is_where_jax_stores_the_programs(tmp_path):
 
 def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
     run = tmp_path / "run"
-    r = _cli("--env", "hopper", "--size", "demo", "--total-env-steps", "600", "--num-evals", "2",
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--total-env-steps", "600", "--num-evals", "2",
              "--episode-length", "30", "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "phase recover / method srlar" in r.stdout and "pi_pre from" in r.stdout
@@ -312,7 +333,7 @@ def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
 def test_cli_stops_on_non_finite_values_and_keeps_the_last_good_checkpoint(tmp_path):
     # A learning rate of 1e30 blows the networks up within the first chunk.
     run = tmp_path / "run"
-    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--num-envs", "4",
+    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "4",
              "--total-env-steps", "400", "--min-replay-size", "64", "--num-evals", "2",
              "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32",
              "--sac.learning-rate", "1e30", "--run-dir", str(run))
@@ -424,7 +445,7 @@ def test_a_run_from_before_a_config_field_existed_resumes_at_its_default(tmp_pat
     # runs' config.json: at its default it is no difference, at another value it is one.
     from srlar_jax import cli
 
-    cfg = config_lib.preset("hopper", "demo", "recover")
+    cfg = config_lib.preset("hopper", "demo", "recover", protocol="fast")
     saved = dataclasses.asdict(cfg)
     del saved["retrain"]["encoder_update_every"]
     (tmp_path / "config.json").write_text(json.dumps({"config": saved}))
@@ -436,9 +457,9 @@ def test_a_run_from_before_a_config_field_existed_resumes_at_its_default(tmp_pat
 
 
 def test_memory_estimate_and_refusal_before_allocation(tmp_path):
-    cfg = config_lib.preset("hopper", "demo")
+    cfg = config_lib.preset("hopper", "demo", protocol="fast")
     est = train.memory_estimate(cfg)
-    env = train.envs.make("hopper", "train")
+    env = train.envs.make("hopper", "train", model="brax")
     # float32: obs, next_obs, action and 7 scalars (reward, termination, truncation, ood,
     # return_to_go, uncertainty, obs_ood).
     row = 4 * (2 * env.observation_size + env.action_size + 7)
@@ -446,7 +467,7 @@ def test_memory_estimate_and_refusal_before_allocation(tmp_path):
     assert est["total"] == est["replay_buffer"] + est["env_states"] > 0
     # 10^11 transitions cannot fit this machine: refused at once, nothing written.
     run = tmp_path / "run"
-    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--buffer-size",
+    r = _cli("--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--buffer-size",
              "100000000000", "--run-dir", str(run))
     assert r.returncode == 2, r.stderr
     assert "needs at least" in r.stderr and "replay buffer" in r.stderr and "--buffer-size" in r.stderr
@@ -457,7 +478,7 @@ def test_prefill_holds_each_random_action_for_its_repeat():
     cfg = config_lib.preset("hopper", "demo", "train", num_envs=4, min_replay_size=24,
                             total_env_steps=400, num_evals=2, episode_length=100,
                             batch_size=8, buffer_size=1000, prefill_action_repeat=3,
-                            sac=SACConfig(policy_hidden=(8,), critic_hidden=(8,)))
+                            sac=SACConfig(policy_hidden=(8,), critic_hidden=(8,)), protocol="fast")
     trainer = train.make_trainer(cfg)
     rs = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     n = int(rs.buffer.size)
