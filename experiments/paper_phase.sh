@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# One phase of one task under the paper protocol on a GPU, 5 seeds per method, the methods as
+# processes side by side on the one GPU (each is latency-bound at 16 envs). A first call starts
+# the runs; later calls on the same warm machine resume them (the replay buffers stay in runs/
+# on that machine). Each call stops itself after TIME_LIMIT s; results go under $OUT.
+#   METHODS="sero sac" experiments/paper_phase.sh PHASE ENV [TIME_LIMIT] [EXTRA CLI ARGS...]
+#   PHASE: train (pi_pre) or recover (retraining from the shipped pi_pre)
+set -u
+phase=${1:?train or recover}; env=${2:?task}; limit=${3:-480}; shift 3 2>/dev/null || shift $#
+out=${OUT:-/tmp/out}; mkdir -p "$out"
+methods=${METHODS:-sero}
+n=$(wc -w <<< "$methods")
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 2))")
+for method in $methods; do
+  dir=runs/paper-$env-$phase-$method
+  if [ -f "$dir/config.json" ]; then how=(--resume "$dir"); else how=(--run-dir "$dir"); fi
+  python3 -m srlar_jax.train --env "$env" --phase "$phase" --retrain.method "$method" \
+    --num-seeds 5 --checkpoint-every 1000 --time-limit "$limit" "${how[@]}" "$@" \
+    > "$out/$phase-$method.log" 2>&1 &
+done
+wait
+for method in $methods; do
+  dir=runs/paper-$env-$phase-$method
+  files=(config.json metrics.csv summary.json)
+  [ "$phase" = train ] && files+=(pretrained)
+  tar czf "$out/$phase-$method.tgz" -C "$dir" "${files[@]}" 2>/dev/null
+  tail -3 "$out/$phase-$method.log"
+done
