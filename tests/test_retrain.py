@@ -408,11 +408,11 @@ def test_reset_temperature_starts_at_init_alpha(reset):
     jax.tree.map(np.testing.assert_array_equal, rs.sac.policy_params, pre["policy_params"])
 
 
-@pytest.mark.parametrize("method", ["srlar", "sac", "sero"])
-def test_paper_start_loads_pi_pres_actor_only(method):
+def test_paper_start_loads_pi_pres_actor_only():
     # SeRO's retraining start (RetrainConfig's defaults, the paper protocol): pi_pre's actor,
     # a fresh critic, alpha = init_alpha (1); the return labels still bootstrap with pi_pre's
-    # target critic.
+    # target critic. The selection is the same for every method (make_trainer's `keep`).
+    method = "srlar"
     cfg = _tiny(method)
     cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(
         cfg.retrain, load_critic=False, reset_temperature=True))
@@ -424,9 +424,8 @@ def test_paper_start_loads_pi_pres_actor_only(method):
     assert float(np.exp(rs.sac.log_alpha)) == pytest.approx(cfg.sac.init_alpha)
     assert any(np.abs(np.asarray(fresh) - np.asarray(loaded)).max() > 0 for fresh, loaded in
                zip(jax.tree.leaves(rs.sac.q_params), jax.tree.leaves(pre["q_params"])))
-    if method == "srlar":
-        jax.tree.map(np.testing.assert_array_equal, rs.retrain.label_q_params,
-                     pre["target_q_params"])
+    jax.tree.map(np.testing.assert_array_equal, rs.retrain.label_q_params,
+                 pre["target_q_params"])
 
 
 def test_fast_preset_keeps_pi_pres_critic_and_temperature_but_not_for_sero():
