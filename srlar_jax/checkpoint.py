@@ -212,8 +212,8 @@ def pretrained_model(meta: dict) -> str:
 
 
 # How a pretrained.json's sero_variance_max was recorded (its "sero_variance_from"). Maps
-# without the field predate session 10, when the random-action prefill still entered m_j and
-# its unsettled observation normaliser set every entry (srlar_jax.sero).
+# without the field predate 35d48e9 (2026-12-14), when the random-action prefill still entered
+# m_j and its unsettled observation normaliser set every entry (srlar_jax.sero).
 SERO_VARIANCE_FROM = "training_iterations"
 
 

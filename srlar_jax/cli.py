@@ -83,14 +83,9 @@ class Args:
     Defaults to $JAX_COMPILATION_CACHE_DIR where that is set."""
     split_evaluation: bool = True
     """Compile each chunk's evaluation as a program of its own (`train.compiled_chunk_parts`),
-    after the training program, beside the prefill and the first chunk: the first training
-    step then waits only on the training program's compile. On by default since session 42:
-    on a 2-core CPU (Ant demo, cache off, three alternating pairs) it brought the first step
-    from 52.5-59.3 s to 28.5-37.3 s and the whole run from 71-86 s to 54-79 s
-    (experiments/results/2026-12-20-cpu-split-evaluation/). Not timed on a GPU with the
-    prefill in the chunk program; before that (init compiling the prefill's physics beside
-    it) an H200 showed the same steady rate both ways and no earlier first step.
-    --no-split-evaluation compiles the chunk and its evaluation as one program."""
+    after the training program, so the first training step waits only on the training
+    program's compile; --no-split-evaluation compiles the two as one program. Timings:
+    docs/design-notes.md."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
@@ -336,9 +331,9 @@ class _BackgroundCompile:
     after another in a daemon thread (XLA compiles without the GIL); `result(i)` waits for
     the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
     not one per program: beside init's compile and the prefill (then in init's program), a
-    third concurrent compile slowed the first training step on a 2-core CPU (session 12). A
-    daemon thread, so a run refused meanwhile (a bad checkpoint) exits at once instead of
-    after the compile.
+    third concurrent compile slowed the first training step on a 2-core CPU (02ca1f6's A/B,
+    docs/design-notes.md). A daemon thread, so a run refused meanwhile (a bad checkpoint)
+    exits at once instead of after the compile.
     `compiler_options`: XLA options of these programs alone (`Lowered.compile`'s argument,
     e.g. {"xla_gpu_enable_command_buffer": "..."}), None for the defaults."""
 

@@ -77,37 +77,13 @@ class RetrainConfig:
     kl_beta: float = 0.1
     """beta of Eq. 3 (srlar, kl_only)."""
     kl_where: Literal["in_distribution", "everywhere", "anchor_set"] = "in_distribution"
-    """States whose KL to pi_pre enters the actor loss. The paper does not say. Default: the
-    in-distribution states of the batch only, where pi_pre is the policy to keep. Out of
-    distribution pi_pre extrapolates: the shipped Ant's, flipped, has saturated pre-tanh means
-    (|mean| ~10 against ~1.2 in the normal env) and log-stds ~-6 against -2
-    (experiments/probe_pi_pre_ood.py); holding pi there kept its entropy at about -137 (target
-    -8), so the temperature and then Q diverged (alpha 7e3, Q -2e6 within 5M steps; measured,
-    experiments/results/2026-12-13-retrain/). "everywhere" is the literal reading. A state
-    counts as in distribution by its own OOD flag (`Transition.obs_ood`); up to session 6 the
-    next state's flag was used, which put the last OOD step of every turn-over into the KL
-    (per-state KL 1e3-3e4 nats there against 60-1600 in distribution,
-    experiments/probe_kl_balance.py). "anchor_set" (not in the paper): none of the batch's
-    states, but a fresh draw of batch_size states from pi_pre's anchor set each update, i.e.
-    pi_pre's own normal-env states, the task the KL keeps. In run 7 the KL runs' actions
-    matched pi_pre's on the last OOD step of a turn-over, where no KL acts but the states are
-    next to the just-returned ones where it does (mean action difference 0.35 against 0.91
-    without the KL), while elsewhere out of distribution they differed as much as plain
-    SAC's (0.94-1.02 against 0.91-0.99); anchor states are far from the turn-over. (That last
-    step turned out not to decide the turn-over: experiments/probe_turn_over_step.py.) Run 8
-    (kl_only, one seed): normal-env actions stayed at pi_pre's (difference 0.06), the
-    turn-over states were left free (0.99), and 14% of training episodes returned, against 1%
-    with the batch's states and 42-61% without a KL."""
+    """States whose KL to pi_pre enters the actor loss: the batch's in-distribution states (by
+    their own OOD flag), all of the batch's, or a fresh draw of pi_pre's anchor-set states each
+    update (not in the paper). The paper does not say; see docs/design-notes.md."""
     kl_start_update: int = 0
-    """Gradient update of retraining from which the KL of Eq. 3 is on (before it, the actor
-    loss is SAC's alone; the KL is still logged). 0: from the start, the paper's method. Not
-    in the paper: in run 6 (experiments/results/2026-12-13-retrain/) every variant with the KL
-    stayed flipped while SAC and aux_only learnt to turn the Ant over, by moving far from
-    pi_pre; a later KL lets the turn-over be learnt first. One update per
-    `grad_updates_per_iteration` per iteration: at 256 envs and 32 updates an iteration, 10,000
-    updates are about 80,000 env steps after the prefill. Run 8 (kl_only, KL from update
-    30,000, one seed): 57% and 80% of training episodes returned before the KL came on, 0-9%
-    after; the turn-over was learnt first and then lost."""
+    """Gradient update of retraining (>= 0) from which the KL of Eq. 3 is on; before it the actor
+    loss is SAC's alone (the KL is still logged). 0: the paper's method. See
+    docs/design-notes.md."""
     load_critic: bool = False
     """Load pi_pre's critic (and target critic) too; False starts the critic fresh, as SeRO's
     retraining does (the paper protocol). The actor is always pi_pre's."""
@@ -115,13 +91,8 @@ class RetrainConfig:
     """Start at alpha = sac.init_alpha (SeRO's retraining: alpha 1) instead of pi_pre's learnt
     temperature."""
     freeze_normalizer: bool = True
-    """Keep pi_pre's observation normaliser fixed while retraining (every method). pi_pre's
-    networks were trained on its statistics, and the KL's reference pi_pre sees them; updating
-    them with flipped observations shrinks an upright Ant's orientation inputs (the Ant's
-    torso-quaternion x std 0.083 -> 0.17 after a 2^20-step prefill at the spawn pose, computed
-    from the shipped statistics by experiments/probe_retrain_inputs.py), so the same
-    parameters act differently from pi_pre from the first update on. False updates it as in
-    the training phase (sessions 1-6 did)."""
+    """Keep pi_pre's observation normaliser fixed while retraining (every method); False updates it
+    as in the training phase. See docs/design-notes.md."""
     return_label: Literal["episode", "chunk"] = "episode"
     """Z of Eq. 1's bins: "episode", the discounted return of the rest of the episode, written
     into the buffer when the episode ends (bootstrapped with the label critic only at the time
@@ -129,35 +100,15 @@ class RetrainConfig:
     return within the collection chunk, bootstrapped where it ends (one step per chunk at
     unroll_length 1)."""
     label_critic: Literal["pretrained", "current"] = "pretrained"
-    """Which critic bootstraps the return labels Z of Eq. 1's bins: pi_pre's target critic,
-    frozen (with pi_pre's action), or the one being retrained. The retrained critic learns the
-    aux reward too, so with "current" the labels of flipped states carry the value of future
-    aux reward: in run 6 (experiments/results/2026-12-13-retrain/) the B+ share of srlar's
-    batches, almost all flipped states, rose to 0.52-0.66 and r_aux with it (to 6.5 a step, Q
-    to 700), rewarding the agent for staying flipped. pi_pre's critic values the original task
-    only: flipped states median -245, its anchor states 198 (shipped Ant,
-    experiments/probe_retrain_inputs.py). DESIGN.md: "OOD samples land in B- because their
-    reward is 0"."""
+    """Which critic bootstraps the return labels Z of Eq. 1's bins: pi_pre's target critic, frozen
+    (with pi_pre's action), or the one being retrained. See docs/design-notes.md."""
     label_ood_value: Literal["zero", "critic"] = "zero"
-    """V(s') of the labels' bootstraps where s' is out of distribution (the buffer's `ood`
-    flag). "zero": 0, as in pi_pre's training phase, where an OOD state ends the episode, so
-    pi_pre's critic was never fitted there; and the paper's scoring pays 0 there. "critic":
-    the label critic's value, an extrapolation for pi_pre's (sessions 6-7 and run 7 used it).
-    With it, the shipped Ant's flipped prefill labels spread over -1770..76 and B+, over the
-    running range, held 7% of run 7's srlar batches in its first chunk and 64% in its last,
-    almost all flipped (B+'s edge stayed at -22), with r_aux paying 6 a step for staying
-    flipped. With "zero" a flipped-to-flipped step is labelled 0 and only the steps that turn
-    the Ant over take pi_pre's value (DESIGN.md: "OOD samples land in B- because their
-    reward is 0"). experiments/probe_return_bins.py measures both."""
+    """V(s') of the labels' bootstraps where s' is out of distribution: 0, as pi_pre's training
+    phase ends the episode there, or the label critic's value. See docs/design-notes.md."""
     return_range: Literal["running", "anchor_set"] = "running"
-    """[R_min, R_max] that the K bins split. "running": the running extremes of the anchor set
-    and every replay label (DESIGN.md, Algorithm 1); one extreme label lowers R_min for good.
-    "anchor_set": the anchor set's label range, fixed (labels outside it go to the end bins),
-    so flipped labels cannot stretch the bins; not in the paper. On the shipped Ant with
-    pi_pre's critic the prefill's flipped labels reach -1770 (median -193), which puts B+'s
-    edge at -52 and 12% of the flipped rows in B+ before the first update, 51% once R_min
-    reaches -2500; with the anchor set's range [-60, 377] the edge is 290 and no prefill row
-    is in B+ (experiments/probe_return_bins.py)."""
+    """[R_min, R_max] that the K bins split: the running extremes of the anchor set and every replay
+    label (Algorithm 1), or the anchor set's label range, fixed (not in the paper). See
+    docs/design-notes.md."""
     num_bins: int = 10
     """K: equal-width return bins over [R_min, R_max] (`return_range`)."""
     num_positive_bins: int = 2
@@ -177,23 +128,14 @@ class RetrainConfig:
     distance: Literal["euclidean", "cosine"] = "euclidean"
     """dis of Eq. 1 and 2."""
     pairs: Literal["rotation", "shuffle"] = "rotation"
-    """The pairs Eq. 1 is taken on, among the replay batch and as many anchor-set rows (each
-    half an i.i.d. draw): "rotation" (default) pairs row i with row i + b//2
-    (`abstraction.pairing`), the same pairs in distribution as a shuffle, without its sorts;
-    "shuffle" draws a uniform permutation every encoder step (up to session 39's code; its
-    cost: `abstraction.pairing`'s docstring). Kept for comparison
-    (experiments/profile_step.py --variants srlar srlar_shuffle)."""
+    """Eq. 1's pairs among the replay batch and as many anchor-set rows: row i with row i + b//2
+    (`abstraction.pairing`), or a uniform shuffle each encoder step (kept for comparison)."""
     encoder_learning_rate: float = 3e-4
     """Adam learning rate of the encoder phi and the discriminator w."""
     encoder_update_every: int = 1
-    """The encoder and discriminator take one Adam step on Eq. 1 every this many SAC updates
-    (the first of each group of an iteration's grad_updates_per_iteration, which it must
-    divide); r_aux is computed on every update, with the encoder as it stands. 1 (default):
-    a step on every update, as DESIGN.md builds it; the paper does not say how often. Larger
-    values trade encoder steps for speed (issue 6: the encoder and aux reward took a third of
-    an srlar iteration on an H100, experiments/results/2026-12-13-profile/). On a CPU Ant
-    probe the abstraction tracked encoder steps, not SAC updates: k = 8 (the only k > 1
-    measured) delayed it 8-fold (experiments/results/2026-12-17-encoder-update-every/)."""
+    """The encoder and discriminator take one Adam step on Eq. 1 every this many SAC updates (>= 1,
+    dividing grad_updates_per_iteration); r_aux is computed on every update. See
+    docs/design-notes.md."""
     embed_dim: int = 32
     """Size of the L2-normalised embedding phi(s, a)."""
     encoder_hidden: tuple[int, ...] = (256, 256)
@@ -256,12 +198,8 @@ class Config:
     min_replay_size: int = 8192
     """Transitions collected with uniform random actions before training."""
     prefill_action_repeat: int = 1
-    """Those random actions are each held for this many steps of an episode. Retraining's
-    full preset holds them for 5 and prefills 2^20 transitions (a whole episode per env at
-    Ant's 1024 envs): on the flipped Ant,
-    random actions held for 5 steps right it in ~20% of 1000-step episodes against ~2.5%
-    re-drawn every step, and no random episode returns within its first 64 steps
-    (experiments/results/2026-12-13-retrain/ant-flip-probe.md)."""
+    """Those random actions are each held for this many steps of an episode (>= 1; the fast
+    protocol's retraining holds them for 5). See docs/design-notes.md."""
     num_evals: int = 20
     """Evaluations (and host visits: progress, metrics, checkpoint) over the run."""
     num_eval_envs: int = 128
@@ -441,8 +379,8 @@ def detect_size() -> Size:
     return "full" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "demo"
 
 
-# Full-size settings per task (GPU). Chosen for MJX's throughput: many envs, several gradient
-# steps per iteration on large batches.
+# The fast protocol's full-size settings per task (GPU): many envs, several gradient steps per
+# iteration on large batches, for MJX's throughput (docs/design-notes.md).
 _FULL = {
     "ant": dict(num_envs=1024, total_env_steps=60_000_000, batch_size=4096,
                 grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
@@ -454,14 +392,9 @@ _FULL = {
                      grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
 }
 
-# The planar walkers' training phase at one gradient update per 4 env steps (128 envs, 32
-# updates of batch 256 per iteration). Their _FULL rows (one update per 256 env steps) gave
-# weak pi_pres: the Hopper 766 after 7.55M env steps on an H100, and at 1024 envs 939 after
-# 6.05M, falling after 262 steps on average; the Walker2d 502 after 6.05M on an H100, falling
-# after 184 steps. This row gave the Hopper 2555 +- 923 over 5 seeds after 1M env steps on an
-# H200, in 5 min 52 s for the 5 seeds (experiments/results/2026-12-19-h200-bench/), and the
-# Walker2d 3278 +- 760 over 5 seeds after 0.70M env steps, stopped by its time limit
-# (experiments/results/2026-12-20-h200-session39/). Retraining keeps the _FULL rows.
+# The planar walkers' training phase under the fast protocol: one gradient update per 4 env
+# steps (128 envs, 32 updates of batch 256 per iteration), where their _FULL rows gave weak
+# pi_pres (docs/design-notes.md). Retraining keeps the _FULL rows.
 _PLANAR_TRAIN_FULL = dict(num_envs=128, total_env_steps=1_000_000, batch_size=256,
                           grad_updates_per_iteration=32, buffer_size=1_000_000,
                           min_replay_size=10_000, num_evals=10)

@@ -222,7 +222,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         was set in the prefill and never raised after it (median 151); the shipped SeRO Ant,
         trained before this rule, has a median m_j of 321, while its own states reach at most
         0.07 of m_j, which held u(s) near 0.05 out of distribution
-        (experiments/results/2026-12-13-retrain/README.md, run 9)."""
+        (experiments/results/2026-12-13-retrain/README.md, the ant-run9-h100 section)."""
         if use_sero and recover:
             trs = sero.label(sstate, sac_state, trs, key)
         elif use_sero and prefill is False:
