@@ -5,11 +5,17 @@
 - `restore_pytree(path, target)`: refuses a checkpoint whose tree or array shapes do not fit
   `target`, naming each differing leaf with both shapes.
 - `write_json(path, obj)`: temp file + `os.replace`, never a half-written file.
+
+A read that fails (a corrupt or truncated checkpoint) raises `CheckpointError` once every read
+it started has finished, so nothing of it runs on after the error.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
+import logging
 import os
 import pathlib
 import tempfile
@@ -19,6 +25,11 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+try:
+    from orbax.checkpoint._src import asyncio_utils as _orbax_asyncio
+except ImportError:  # another orbax layout: its own loop handling, undrained
+    _orbax_asyncio = None
 
 
 class CheckpointError(ValueError):
@@ -45,7 +56,44 @@ def write_text(path, text: str) -> None:
 
 
 def write_json(path, obj) -> None:
+    """Writes `obj` as indented JSON to `path`, whole or not at all (`write_text`)."""
     write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def _run_until_drained(coro):
+    """orbax's `_run_sync_via_new_loop` (the coroutine in a fresh event loop), except that when
+    the coroutine fails, the loop first runs the tasks it left behind to their end. orbax reads
+    the arrays of a checkpoint as tasks under one `asyncio.gather`, which raises at the first
+    failed read while the others are still in tensorstore; closing the loop under them makes
+    each one's completion print "RuntimeError: Event loop is closed" from tensorstore's
+    threads."""
+    loop = asyncio.new_event_loop()
+    try:
+        asyncio.set_event_loop(loop)
+        try:
+            return loop.run_until_complete(coro)
+        except BaseException:
+            left = asyncio.all_tasks(loop)
+            if left:
+                loop.run_until_complete(asyncio.gather(*left, return_exceptions=True))
+            raise
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+
+
+@contextlib.contextmanager
+def _drained_orbax():
+    """Within it, orbax runs its coroutines with `_run_until_drained`."""
+    original = getattr(_orbax_asyncio, "_run_sync_via_new_loop", None)
+    if original is None or original is _run_until_drained:
+        yield
+        return
+    _orbax_asyncio._run_sync_via_new_loop = _run_until_drained
+    try:
+        yield
+    finally:
+        _orbax_asyncio._run_sync_via_new_loop = original
 
 
 # orbax cannot store an array with no elements (MJX keeps some, e.g. `act` of a model without
@@ -72,7 +120,7 @@ def save_pytree(path, tree: Any) -> None:
     tree = jax.tree.map(lambda x: np.zeros(_EMPTY_STAND_IN, np.asarray(x).dtype)
                         if _is_empty(x) else x, host)
     only_here = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
-    with ocp.StandardCheckpointer(**({"multiprocessing_options": only_here}
+    with _drained_orbax(), ocp.StandardCheckpointer(**({"multiprocessing_options": only_here}
                                      if jax.process_count() > 1 else {})) as ckptr:
         ckptr.save(path, tree)
         ckptr.wait_until_finished()
@@ -92,11 +140,31 @@ def key_path_str(kp) -> str:
     return "/".join(parts)
 
 
+class _DropRecords(logging.Filter):
+    """Drops the log records whose message starts with `prefix`."""
+
+    def __init__(self, prefix: str):
+        super().__init__()
+        self.prefix = prefix
+
+    def filter(self, record):
+        return not str(record.msg).startswith(self.prefix)
+
+
 def _saved_shapes(ckptr, path) -> dict[str, tuple]:
+    # orbax logs a warning of its own where it finds no array metadata; the error below says it.
+    drop = _DropRecords("Failed to get item metadata")
+    absl_logger = logging.getLogger("absl")
+    absl_logger.addFilter(drop)
     try:
         meta = ckptr.metadata(path)
     except Exception as e:  # orbax raises several types for unreadable dirs
         raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
+    finally:
+        absl_logger.removeFilter(drop)
+    if getattr(meta, "item_metadata", False) is None:
+        raise CheckpointError(f"cannot read checkpoint {path}: it has no metadata of its "
+                              "arrays (orbax's _METADATA file is missing or unreadable)")
     meta_tree = getattr(meta, "item_metadata", meta)
     meta_tree = getattr(meta_tree, "tree", meta_tree)
     return {key_path_str(kp): tuple(m.shape) for kp, m in
@@ -108,7 +176,7 @@ def saved_shapes(path) -> dict[str, tuple]:
     path = pathlib.Path(path).absolute()
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
-    with ocp.StandardCheckpointer() as ckptr:
+    with _drained_orbax(), ocp.StandardCheckpointer() as ckptr:
         return _saved_shapes(ckptr, path)
 
 
@@ -117,7 +185,7 @@ def restore_pytree(path, target: Any) -> Any:
     path = pathlib.Path(path).absolute()
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
-    with ocp.StandardCheckpointer() as ckptr:
+    with _drained_orbax(), ocp.StandardCheckpointer() as ckptr:
         saved = _saved_shapes(ckptr, path)
         wanted = {key_path_str(kp): _EMPTY_STAND_IN if _is_empty(x) else tuple(np.shape(x))
                   for kp, x in jax.tree_util.tree_flatten_with_path(target)[0]}
