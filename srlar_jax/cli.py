@@ -28,12 +28,14 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from typing import Annotated, Literal, Optional
 
 import jax
 import numpy as np
 import tyro
 
+import srlar_jax
 from srlar_jax import checkpoint, config as config_lib, envs, parallel
 from srlar_jax.config import Config, ConfigError
 
@@ -399,12 +401,38 @@ def enable_compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _compiling() -> bool:
+    """Whether a `_BackgroundCompile` thread is still at work."""
+    return any(t.name == "compile" and t.is_alive() for t in threading.enumerate())
+
+
 def main(argv=None) -> int:
+    """Runs the command on `argv` (default sys.argv[1:]) and returns its exit status: 2 for
+    bad input or an unusable checkpoint, 3 for non-finite values, each with one line on stderr.
+    Without `argv` (the command itself) the process ends here (`srlar_jax.end_command`) when
+    it fails or a compile is still running."""
+    command = argv is None
     try:
-        return _main(argv)
+        status = _main(argv)
     except (UsageError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        status = 2
+    except KeyboardInterrupt:
+        if not command:
+            raise
+        print("error: interrupted; a run continues from its last checkpoint with --resume "
+              "RUN_DIR", file=sys.stderr)
+        status = 130
+    except SystemExit:  # --help, or tyro's refusal of a flag (printed already)
+        raise
+    except BaseException:
+        if not command:
+            raise
+        traceback.print_exc()
+        status = 1
+    if command and (status != 0 or _compiling()):
+        srlar_jax.end_command(status)
+    return status
 
 
 def _main(argv=None) -> int:
@@ -612,6 +640,8 @@ def _main(argv=None) -> int:
                 print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
                       f"{steps}); stopped. Last good checkpoint: "
                       f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
+                if tb is not None:
+                    tb.close()
                 return 3
             # The snapshot before the checkpoint: a run killed between the two redoes the chunk
             # and finds its snapshot written (the same state: a resumed run equals the unbroken).

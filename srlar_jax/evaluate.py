@@ -47,6 +47,7 @@ import dataclasses
 import json
 import pathlib
 import tempfile
+import traceback
 import warnings
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -56,6 +57,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+import srlar_jax
 from srlar_jax import checkpoint, envs
 from srlar_jax.sac import SAC, SACConfig, make_sac
 
@@ -467,12 +469,29 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command on `argv` (default sys.argv[1:]) and returns its exit status, 2 with
+    one line on stderr for input it cannot use. Without `argv` (the command itself) a failure
+    ends the process here (`srlar_jax.end_command`)."""
+    command = argv is None
     args = _parser().parse_args(argv)
     try:
-        return _main(args)
+        status = _main(args)
     except EvaluateError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        status = 2
+    except KeyboardInterrupt:
+        if not command:
+            raise
+        print("error: interrupted", file=sys.stderr)
+        status = 130
+    except Exception:
+        if not command:
+            raise
+        traceback.print_exc()
+        status = 1
+    if command and status != 0:
+        srlar_jax.end_command(status)
+    return status
 
 
 def _main(args) -> int:

@@ -37,6 +37,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+import srlar_jax
+
 
 class PlotError(ValueError):
     """Input `plot_run` cannot draw (no run, no metrics); the CLI prints it and exits 2."""
@@ -243,6 +245,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = plot_run(args.run_dir, args.out, dpi=args.dpi)
     except PlotError as e:
         print(f"error: {e}", file=sys.stderr)
+        if argv is None:  # the command itself
+            srlar_jax.end_command(2)
         return 2
     print(f"wrote {out}")
     return 0
