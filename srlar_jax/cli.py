@@ -97,6 +97,9 @@ class Args:
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
     completed, summary.json says it was stopped, and `--resume` continues it."""
+    verbose: bool = False
+    """Show the dependencies' start-up messages (mujoco's "Failed to import warp", Brax's
+    maintenance warning), which the command drops otherwise."""
 
 
 class UsageError(ValueError):

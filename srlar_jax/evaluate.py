@@ -465,6 +465,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=None,
                    help="video frame rate (default: real time, 1 / env dt)")
+    p.add_argument("--verbose", action="store_true",
+                   help="show the dependencies' start-up messages (mujoco's \"Failed to import "
+                        "warp\", Brax's maintenance warning)")
     return p
 
 

@@ -240,6 +240,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("run_dir", help="a run directory of `python -m srlar_jax.train`")
     p.add_argument("--out", default=None, help="the PNG to write (default RUN_DIR/curves.png)")
     p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--verbose", action="store_true",
+                   help="show the dependencies' start-up messages, which the command drops")
     args = p.parse_args(argv)
     try:
         out = plot_run(args.run_dir, args.out, dpi=args.dpi)

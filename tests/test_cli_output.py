@@ -1,6 +1,7 @@
-"""How the commands end: with their exit status, which background threads cannot turn into an
-abort."""
+"""What the commands print and how they end: one line on stderr for an error, no start-up noise
+unless --verbose, exit statuses that background threads cannot turn into an abort."""
 
+import importlib.util
 import os
 import pathlib
 import subprocess
@@ -9,8 +10,51 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+PRETRAINED = ROOT / "srlar_jax" / "assets" / "pretrained"
+WARP_MISSING = importlib.util.find_spec("warp") is None
 
 pytestmark = pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:RuntimeWarning")
+
+
+def _run(*args, env=None, timeout=600):
+    """`python -m <args>` from the repository root, its output as text."""
+    return subprocess.run([sys.executable, "-m", *map(str, args)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout,
+                          env={**os.environ, "MUJOCO_GL": "egl", **(env or {})})
+
+
+def _one_error_line(r, status, *names):
+    """`r` ended with `status`, wrote nothing to stdout and one line to stderr naming `names`."""
+    assert r.returncode == status, (r.returncode, r.stdout, r.stderr)
+    assert r.stdout == "", r.stdout
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    for n in names:
+        assert str(n) in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def test_an_error_after_the_env_is_built_prints_one_line_and_verbose_shows_the_noise():
+    # A pi_pre of another env: refused once the env is built and the checkpoint is looked at,
+    # after mujoco.mjx's import (its warp prints) and Brax's model load (its warning).
+    args = ("srlar_jax.train", "--env", "hopper", "--size", "demo", "--retrain.pretrained",
+            PRETRAINED / "walker2d")
+    _one_error_line(_run(*args), 2, "walker2d", "not 'hopper'")
+    r = _run(*args, "--verbose")
+    assert r.returncode == 2, r.stderr
+    assert "Brax System, piplines and environments are not actively being maintained" in r.stderr
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
+
+
+def test_evaluate_and_plot_errors_are_one_line(tmp_path):
+    missing = tmp_path / "no-run"
+    _one_error_line(_run("srlar_jax.evaluate", "--run", missing), 2, missing)
+    r = _run("srlar_jax.evaluate", "--run", missing, "--verbose")
+    assert r.returncode == 2 and r.stderr.splitlines()[-1].startswith("error: ")
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
+    _one_error_line(_run("srlar_jax.plot", missing), 2, missing)
 
 
 # The command ended while cli._BackgroundCompile's thread waited in jaxlib for an XLA compile:
@@ -18,6 +62,8 @@ pytestmark = pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:Runtime
 # through a C++ frame that cannot unwind ("FATAL: exception not rethrown", status 134).
 _ENDS_WHILE_COMPILING = """
 import sys, threading, time
+import srlar_jax
+srlar_jax.quiet_dependencies()  # as the command does: one line on stderr, nothing on stdout
 import jax, jax.numpy as jnp
 from srlar_jax import checkpoint, cli
 
@@ -58,3 +104,19 @@ def test_the_command_exits_with_its_status_while_a_compile_runs(how, status):
         r = subprocess.run([sys.executable, "-c", _ENDS_WHILE_COMPILING, how], cwd=ROOT,
                            capture_output=True, text=True, timeout=300, env=env)
         assert r.returncode == status, r.stderr[-2000:]
+        assert r.stdout == ""
+        assert r.stderr.splitlines() == (
+            ["error: cannot restore checkpoint RUN/chunk_00003: corrupt"] if status else []), \
+            r.stderr[-2000:]
+
+
+def test_library_import_keeps_the_dependencies_output():
+    # Only the commands drop the noise; `import srlar_jax` in a program of one's own does not.
+    code = ("import sys, warnings, srlar_jax\n"
+            "assert not any(type(f).__name__ == '_QuietImport' for f in sys.meta_path)\n"
+            "import mujoco.mjx\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
