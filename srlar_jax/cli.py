@@ -221,6 +221,35 @@ def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
                          + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
 
 
+def _check_run_dir(path: pathlib.Path, overwrite: bool) -> None:
+    """Refuses a non-empty run directory unless `overwrite`; changes nothing."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"run directory {path} is a file; choose another --run-dir")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise UsageError(f"run directory {path} exists and is not empty; pass "
+                         "--overwrite to replace it or choose another --run-dir")
+
+
+def _check_source(source: str, cfg: Config) -> None:
+    """Refuses a pi_pre or warm-start directory that is not there, before anything is loaded."""
+    flag = "--retrain.pretrained" if cfg.phase == "recover" else "--init-from"
+    if source == "shipped":
+        path = checkpoint.shipped_dir(cfg.env, cfg.retrain.method)
+        if cfg.retrain.method == "sero" and not path.exists():
+            raise checkpoint.CheckpointError(
+                f"no SeRO pretrained policy is shipped for {cfg.env!r} yet (expected {path}); "
+                f"train one with `python -m srlar_jax.train --env {cfg.env} --phase train "
+                "--retrain.method sero` and pass its run_dir/pretrained as --retrain.pretrained")
+        return
+    path = pathlib.Path(source)
+    if not path.is_dir():
+        raise UsageError(f"{flag} {source}: no such directory; pass a run's pretrained/ "
+                         "directory or 'shipped'")
+    if not (path / "pretrained.json").exists():
+        raise UsageError(f"{flag} {source}: not a pretrained directory (no pretrained.json); "
+                         "pass a run's pretrained/ directory or 'shipped'")
+
+
 def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
     """Drops metrics rows of chunks after the checkpoint a resumed run continues from, and
     returns the rows kept (none where the run resumes from before its first checkpoint)."""
@@ -239,10 +268,10 @@ def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
 
 
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
+    """An empty run directory at `path` (`_check_run_dir` first: a non-empty one is replaced
+    only with `overwrite`)."""
+    _check_run_dir(path, overwrite)
     if path.exists() and any(path.iterdir()):
-        if not overwrite:
-            raise UsageError(f"run directory {path} exists and is not empty; pass "
-                             "--overwrite to replace it or choose another --run-dir")
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
 
@@ -271,16 +300,12 @@ def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> in
 
 
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
+    _check_source(source, cfg)
     env = cfg.make_env()
     obs_size = env.observation_size
     sero = cfg.retrain.method == "sero"
     path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method) if source == "shipped"
             else pathlib.Path(source))
-    if sero and source == "shipped" and not path.exists():
-        raise checkpoint.CheckpointError(
-            f"no SeRO pretrained policy is shipped for {cfg.env!r} yet (expected {path}); "
-            f"train one with `python -m srlar_jax.train --env {cfg.env} --phase train "
-            "--retrain.method sero` and pass its run_dir/pretrained as --retrain.pretrained")
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
     if sero:
         tree["sero_variance_max"] = checkpoint.sero_variance_max(meta, path, cfg.sac)
@@ -453,6 +478,24 @@ def _main(argv=None) -> int:
     if args.policy_every < 0:
         raise UsageError(f"--policy-every must be >= 0 (0 keeps only the final policy/), got "
                          f"{args.policy_every}")
+    if cfg.phase == "recover" and args.init_from is not None:
+        raise UsageError("--init-from is for the training phase; the recovery phase loads "
+                         "pi_pre from --retrain.pretrained")
+    source = cfg.retrain.pretrained if cfg.phase == "recover" else args.init_from
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    main_process = jax.process_index() == 0  # writes the run directory
+    # The paths first: nothing is loaded yet (the memory estimate below builds the env).
+    if args.resume is not None:
+        run_dir = pathlib.Path(args.resume)
+        if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
+            raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
+        _check_resume(run_dir, cfg)
+    else:
+        run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+        if main_process:
+            _check_run_dir(run_dir, args.overwrite)
+    if source is not None:
+        _check_source(source, cfg)
     try:
         mesh = parallel.make_mesh(cfg) if cfg.devices > 1 else None
     except parallel.DeviceError as e:
@@ -469,24 +512,12 @@ def _main(argv=None) -> int:
             f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])} over "
             f"{cfg.devices} device(s)), more than the {gib(limit)} of {where}: lower "
             "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
-    if cfg.phase == "recover" and args.init_from is not None:
-        raise UsageError("--init-from is for the training phase; the recovery phase loads "
-                         "pi_pre from --retrain.pretrained")
-    source = cfg.retrain.pretrained if cfg.phase == "recover" else args.init_from
     initial, pre_meta = (None, {}) if source is None else _load_initial_networks(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
-    main_process = jax.process_index() == 0  # writes the run directory
     revision = _git_revision()  # once, at start-up: the code this process loaded
-    if args.resume is not None:
-        run_dir = pathlib.Path(args.resume)
-        if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
-            raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
-        _check_resume(run_dir, cfg)
-    else:
-        run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+    if args.resume is None:
         if main_process:
             _prepare_run_dir(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {

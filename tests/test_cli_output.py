@@ -1,5 +1,5 @@
 """What the commands print and how they end: one line on stderr for an error, no start-up noise
-unless --verbose, exit statuses that background threads cannot turn into an abort."""
+unless --verbose, refusals before anything loads, exit statuses that background threads cannot turn into an abort."""
 
 import importlib.util
 import os
@@ -32,6 +32,15 @@ def _one_error_line(r, status, *names):
     for n in names:
         assert str(n) in lines[0], (n, lines[0])
     return lines[0]
+
+
+def test_a_resume_of_no_run_is_refused_in_one_line_before_pi_pre_loads(tmp_path):
+    # The recovery phase (the default) loaded the shipped pi_pre before it looked at --resume.
+    missing = tmp_path / "nonexistent"
+    _one_error_line(_run("srlar_jax.train", "--env", "hopper", "--size", "demo", "--resume",
+                         missing), 2, missing, "no run there")
+    _one_error_line(_run("srlar_jax.train", "--env", "hopper", "--size", "demo",
+                         "--retrain.pretrained", missing), 2, missing, "no such directory")
 
 
 def test_an_error_after_the_env_is_built_prints_one_line_and_verbose_shows_the_noise():
