@@ -407,6 +407,20 @@ def check_video_path(path) -> pathlib.Path:
     return path
 
 
+VIDEO_INSTALL = "pip install 'srlar_jax[video]' (from a checkout: pip install -e '.[video]')"
+
+
+def check_video_dependencies() -> None:
+    """Raises `EvaluateError` with the install command if imageio or its ffmpeg plugin
+    (the optional `video` dependencies that `write_video` needs) cannot be imported."""
+    try:
+        import imageio.v2  # noqa: F401
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError as e:
+        raise EvaluateError(f"--video needs imageio with its ffmpeg plugin ({e}); install them "
+                            f"with {VIDEO_INSTALL}") from None
+
+
 def write_video(path, frames: np.ndarray, fps: float) -> pathlib.Path:
     """Writes `frames` ((F, H, W, 3) uint8, H and W even) as an H.264 MP4 at `fps`, whole or
     not at all: into a temporary file beside `path`, then renamed."""
@@ -507,6 +521,7 @@ def _main(args) -> int:
         if args.fps is not None and not args.fps > 0:
             raise EvaluateError(f"--fps must be > 0, got {args.fps}")
         video = check_video_path(args.video)
+        check_video_dependencies()
     if args.run is not None:
         if args.policy_seed < 0:
             raise EvaluateError(f"--policy-seed must be >= 0, got {args.policy_seed}")

@@ -1,5 +1,6 @@
 """What the commands print and how they end: one line on stderr for an error, no start-up noise
-unless --verbose, refusals before anything loads, exit statuses that background threads cannot turn into an abort."""
+unless --verbose, refusals before anything loads (a missing path, a missing optional
+dependency), exit statuses that background threads cannot turn into an abort."""
 
 import importlib.util
 import os
@@ -64,6 +65,33 @@ def test_evaluate_and_plot_errors_are_one_line(tmp_path):
     if WARP_MISSING:
         assert "Failed to import warp" in r.stdout
     _one_error_line(_run("srlar_jax.plot", missing), 2, missing)
+
+
+def test_video_without_imageio_is_refused_before_any_work(tmp_path):
+    # A directory first on the path whose `imageio` cannot be imported, as without the extra.
+    hidden = tmp_path / "site"
+    (hidden / "imageio").mkdir(parents=True)
+    (hidden / "imageio" / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'imageio'\", name='imageio')\n")
+    path = os.pathsep.join([str(hidden), str(ROOT), os.environ.get("PYTHONPATH", "")])
+    video = tmp_path / "hopper.mp4"
+    line = _one_error_line(
+        _run("srlar_jax.evaluate", "--pretrained", "shipped", "--env", "hopper", "--video", video,
+             env={"PYTHONPATH": path}), 2,
+        "--video", "No module named 'imageio'", "pip install 'srlar_jax[video]'", ".[video]")
+    assert "srlar_jax.evaluate:" not in line and not video.exists()
+
+
+@pytest.mark.parametrize("module", ["imageio", "imageio_ffmpeg"])
+def test_check_video_dependencies_names_the_install_command(monkeypatch, module):
+    from srlar_jax import evaluate
+
+    evaluate.check_video_dependencies()  # installed here
+    monkeypatch.setitem(sys.modules, module, None)
+    if module == "imageio":
+        monkeypatch.delitem(sys.modules, "imageio.v2", raising=False)
+    with pytest.raises(evaluate.EvaluateError, match=r"pip install 'srlar_jax\[video\]'"):
+        evaluate.check_video_dependencies()
 
 
 # The command ended while cli._BackgroundCompile's thread waited in jaxlib for an XLA compile:
