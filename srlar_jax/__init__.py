@@ -11,6 +11,7 @@ import contextlib
 import importlib.abc
 import io
 import os
+import secrets
 import sys
 import warnings
 from typing import NoReturn
@@ -93,6 +94,24 @@ def end_command(status: int) -> NoReturn:
         except (OSError, ValueError):
             pass
     os._exit(status)
+
+
+_TEMP_FLAGS = (os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+               | getattr(os, "O_CLOEXEC", 0))
+
+
+def temp_file_beside(path, suffix: str = ".tmp") -> tuple[int, str]:
+    """(fd, name) of a new, empty file in `path`'s directory for a write that is renamed into
+    place, with the mode the umask gives a new file (tempfile.mkstemp's is 0600)."""
+    path = os.fspath(path)
+    head, tail = os.path.split(path)
+    for _ in range(100):
+        name = os.path.join(head, f".{tail}.{secrets.token_hex(4)}{suffix}")
+        try:
+            return os.open(name, _TEMP_FLAGS, 0o666), name
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name beside {path}")
 
 
 _argv = command_argv()

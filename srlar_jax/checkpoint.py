@@ -18,13 +18,14 @@ import json
 import logging
 import os
 import pathlib
-import tempfile
 import warnings
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from srlar_jax import temp_file_beside
 
 try:
     from orbax.checkpoint._src import asyncio_utils as _orbax_asyncio
@@ -43,7 +44,7 @@ def write_text(path, text: str) -> None:
         return
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temp_file_beside(path)
     try:
         with os.fdopen(fd, "w", newline="") as f:
             f.write(text)

@@ -430,7 +430,7 @@ def write_video(path, frames: np.ndarray, fps: float) -> pathlib.Path:
     frames = np.asarray(frames, np.uint8)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[1] % 2 or frames.shape[2] % 2:
         raise ValueError(f"frames must be (F, H, W, 3) with H and W even, got {frames.shape}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.mp4")
+    fd, tmp = srlar_jax.temp_file_beside(path, ".tmp.mp4")
     os.close(fd)
     try:
         # macro_block_size 2: H.264 with yuv420p needs even sizes; no resizing to 16s.

@@ -31,7 +31,6 @@ import math
 import os
 import pathlib
 import sys
-import tempfile
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -156,7 +155,7 @@ def _fmt_steps(x, _pos=None) -> str:
 
 
 def _atomic_savefig(fig, out: pathlib.Path, dpi: int) -> None:
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp.png")
+    fd, tmp = srlar_jax.temp_file_beside(out, ".tmp.png")
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi, format="png")

@@ -1,14 +1,20 @@
 """What the commands print and how they end: one line on stderr for an error, no start-up noise
 unless --verbose, refusals before anything loads (a missing path, a missing optional
-dependency), exit statuses that background threads cannot turn into an abort."""
+dependency), exit statuses that background threads cannot turn into an abort; and result files
+with the umask's mode."""
 
 import importlib.util
 import os
 import pathlib
+import stat
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+
+import srlar_jax
+from srlar_jax import checkpoint
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PRETRAINED = ROOT / "srlar_jax" / "assets" / "pretrained"
@@ -145,6 +151,48 @@ def test_the_command_exits_with_its_status_while_a_compile_runs(how, status):
         assert r.stderr.splitlines() == (
             ["error: cannot restore checkpoint RUN/chunk_00003: corrupt"] if status else []), \
             r.stderr[-2000:]
+
+
+@pytest.fixture
+def umask():
+    """Sets the process's umask for the test and puts the old one back."""
+    old = os.umask(0o022)
+    yield os.umask
+    os.umask(old)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_written_files_get_the_umask_mode(tmp_path, umask):
+    from srlar_jax import evaluate, plot
+
+    for mask in (0o022, 0o027, 0o002):
+        umask(mask)
+        d = tmp_path / f"u{mask:03o}"
+        d.mkdir()
+        checkpoint.write_json(d / "summary.json", {"a": 1})
+        # As a resume rewrites metrics.csv (the rows it keeps).
+        checkpoint.write_text(d / "metrics.csv",
+                              "chunk,seed,env_steps,eval/return\n1,0,10,1.0\n2,0,20,2.0\n")
+        plot.plot_run(d, d / "curves.png", dpi=20)
+        evaluate.write_video(d / "v.mp4", np.zeros((2, 16, 16, 3), np.uint8), fps=10)
+        for name in ("summary.json", "metrics.csv", "curves.png", "v.mp4"):
+            assert _mode(d / name) == 0o666 & ~mask, (name, oct(_mode(d / name)), oct(mask))
+        assert sorted(p.name for p in d.iterdir()) == [
+            "curves.png", "metrics.csv", "summary.json", "v.mp4"]  # no temporary file left
+
+
+def test_temp_file_beside_is_new_and_hidden(tmp_path):
+    fd, name = srlar_jax.temp_file_beside(tmp_path / "config.json")
+    os.close(fd)
+    fd2, name2 = srlar_jax.temp_file_beside(tmp_path / "config.json")
+    os.close(fd2)
+    assert name != name2
+    for n in (name, name2):
+        p = pathlib.Path(n)
+        assert p.parent == tmp_path and p.name.startswith(".config.json.") and p.stat().st_size == 0
 
 
 def test_library_import_keeps_the_dependencies_output():
