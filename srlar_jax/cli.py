@@ -28,12 +28,14 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from typing import Annotated, Literal, Optional
 
 import jax
 import numpy as np
 import tyro
 
+import srlar_jax
 from srlar_jax import checkpoint, config as config_lib, envs, parallel
 from srlar_jax.config import Config, ConfigError
 
@@ -90,6 +92,9 @@ class Args:
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it
     completed, summary.json says it was stopped, and `--resume` continues it."""
+    verbose: bool = False
+    """Show the dependencies' start-up messages (mujoco's "Failed to import warp", Brax's
+    maintenance warning), which the command drops otherwise."""
 
 
 class UsageError(ValueError):
@@ -211,6 +216,54 @@ def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
                          + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
 
 
+def _check_run_dir(path: pathlib.Path, overwrite: bool) -> None:
+    """Refuses a non-empty run directory unless `overwrite`; changes nothing."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"run directory {path} is a file; choose another --run-dir")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise UsageError(f"run directory {path} exists and is not empty; pass "
+                         "--overwrite to replace it or choose another --run-dir")
+
+
+def _check_source(source: str, cfg: Config) -> None:
+    """Refuses a pi_pre or warm-start directory that is not there, before anything is loaded."""
+    _pretrained_path(source, cfg)
+
+
+def _pretrained_path(source: str, cfg: Config, announce: bool = False) -> pathlib.Path:
+    """The pretrained directory `source` names ("shipped": the one shipped for the run's env,
+    model and method); raises a one-line error where there is none. Until SAC's pi_pre is
+    shipped for a model, SeRO's dropout actor (dropout off) stands in for it (`announce`
+    says so)."""
+    flag = "--retrain.pretrained" if cfg.phase == "recover" else "--init-from"
+    if source != "shipped":
+        path = pathlib.Path(source)
+        if not path.is_dir():
+            raise UsageError(f"{flag} {source}: no such directory; pass a run's pretrained/ "
+                             "directory or 'shipped'")
+        if not (path / "pretrained.json").exists():
+            raise UsageError(f"{flag} {source}: not a pretrained directory (no pretrained.json); "
+                             "pass a run's pretrained/ directory or 'shipped'")
+        return path
+    sero = cfg.retrain.method == "sero"
+    path = checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model)
+    dropout_actor = checkpoint.shipped_dir(cfg.env, "sero", cfg.model)
+    if not path.exists() and not sero and dropout_actor.exists():
+        if announce:
+            print(f"  no SAC pi_pre shipped for {cfg.env} on model {cfg.model} yet: using SeRO's "
+                  f"dropout actor {dropout_actor}, dropout off", flush=True)
+        return dropout_actor
+    if not path.exists():
+        actor = "SeRO's dropout actor" if sero else "SAC's actor"
+        raise checkpoint.CheckpointError(
+            f"no pretrained policy ({actor}) is shipped for {cfg.env!r} on model {cfg.model!r} "
+            f"yet (expected {path}); shipped: {', '.join(checkpoint.shipped())}. Train one "
+            f"with `python -m srlar_jax.train --env {cfg.env} --phase train --model {cfg.model}"
+            + (" --retrain.method sero" if sero else "") + "` and pass its run_dir/pretrained "
+            "as --retrain.pretrained, or choose another --model or --retrain.method")
+    return path
+
+
 def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
     """Drops metrics rows of chunks after the checkpoint a resumed run continues from, and
     returns the rows kept (none where the run resumes from before its first checkpoint)."""
@@ -229,10 +282,10 @@ def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
 
 
 def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
+    """An empty run directory at `path` (`_check_run_dir` first: a non-empty one is replaced
+    only with `overwrite`)."""
+    _check_run_dir(path, overwrite)
     if path.exists() and any(path.iterdir()):
-        if not overwrite:
-            raise UsageError(f"run directory {path} exists and is not empty; pass "
-                             "--overwrite to replace it or choose another --run-dir")
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
 
@@ -261,25 +314,10 @@ def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> in
 
 
 def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
+    path = _pretrained_path(source, cfg, announce=True)
     env = cfg.make_env()
     obs_size = env.observation_size
     sero = cfg.retrain.method == "sero"
-    path = (checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model) if source == "shipped"
-            else pathlib.Path(source))
-    dropout_actor = checkpoint.shipped_dir(cfg.env, "sero", cfg.model)
-    if source == "shipped" and not path.exists() and not sero and dropout_actor.exists():
-        # Until SAC's pi_pre is shipped for this model, SeRO's (dropout off) stands in for it.
-        print(f"  no SAC pi_pre shipped for {cfg.env} on model {cfg.model} yet: using SeRO's "
-              f"dropout actor {dropout_actor}, dropout off", flush=True)
-        path = dropout_actor
-    if source == "shipped" and not path.exists():
-        actor = "SeRO's dropout actor" if sero else "SAC's actor"
-        raise checkpoint.CheckpointError(
-            f"no pretrained policy ({actor}) is shipped for {cfg.env!r} on model {cfg.model!r} "
-            f"yet (expected {path}); shipped: {', '.join(checkpoint.shipped())}. Train one "
-            f"with `python -m srlar_jax.train --env {cfg.env} --phase train --model {cfg.model}"
-            + (" --retrain.method sero" if sero else "") + "` and pass its run_dir/pretrained "
-            "as --retrain.pretrained, or choose another --model or --retrain.method")
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
     trained_on = checkpoint.pretrained_model(meta)
     if trained_on != cfg.model:
@@ -408,12 +446,38 @@ def enable_compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _compiling() -> bool:
+    """Whether a `_BackgroundCompile` thread is still at work."""
+    return any(t.name == "compile" and t.is_alive() for t in threading.enumerate())
+
+
 def main(argv=None) -> int:
+    """Runs the command on `argv` (default sys.argv[1:]) and returns its exit status: 2 for
+    bad input or an unusable checkpoint, 3 for non-finite values, each with one line on stderr.
+    Without `argv` (the command itself) the process ends here (`srlar_jax.end_command`) when
+    it fails or a compile is still running."""
+    command = argv is None
     try:
-        return _main(argv)
+        status = _main(argv)
     except (UsageError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        status = 2
+    except KeyboardInterrupt:
+        if not command:
+            raise
+        print("error: interrupted; a run continues from its last checkpoint with --resume "
+              "RUN_DIR", file=sys.stderr)
+        status = 130
+    except SystemExit:  # --help, or tyro's refusal of a flag (printed already)
+        raise
+    except BaseException:
+        if not command:
+            raise
+        traceback.print_exc()
+        status = 1
+    if command and (status != 0 or _compiling()):
+        srlar_jax.end_command(status)
+    return status
 
 
 def _main(argv=None) -> int:
@@ -431,6 +495,24 @@ def _main(argv=None) -> int:
     if args.policy_every < 0:
         raise UsageError(f"--policy-every must be >= 0 (0 keeps only the final policy/), got "
                          f"{args.policy_every}")
+    if cfg.phase == "recover" and args.init_from is not None:
+        raise UsageError("--init-from is for the training phase; the recovery phase loads "
+                         "pi_pre from --retrain.pretrained")
+    source = cfg.retrain.pretrained if cfg.phase == "recover" else args.init_from
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    main_process = jax.process_index() == 0  # writes the run directory
+    # The paths first: nothing is loaded yet (the memory estimate below builds the env).
+    if args.resume is not None:
+        run_dir = pathlib.Path(args.resume)
+        if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
+            raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
+        _check_resume(run_dir, cfg)
+    else:
+        run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+        if main_process:
+            _check_run_dir(run_dir, args.overwrite)
+    if source is not None:
+        _check_source(source, cfg)
     try:
         mesh = parallel.make_mesh(cfg) if cfg.devices > 1 else None
     except parallel.DeviceError as e:
@@ -447,24 +529,12 @@ def _main(argv=None) -> int:
             f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])} over "
             f"{cfg.devices} device(s)), more than the {gib(limit)} of {where}: lower "
             "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
-    if cfg.phase == "recover" and args.init_from is not None:
-        raise UsageError("--init-from is for the training phase; the recovery phase loads "
-                         "pi_pre from --retrain.pretrained")
-    source = cfg.retrain.pretrained if cfg.phase == "recover" else args.init_from
     initial, pre_meta = (None, {}) if source is None else _load_initial_networks(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
-    main_process = jax.process_index() == 0  # writes the run directory
     revision = _git_revision()  # once, at start-up: the code this process loaded
-    if args.resume is not None:
-        run_dir = pathlib.Path(args.resume)
-        if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
-            raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
-        _check_resume(run_dir, cfg)
-    else:
-        run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
+    if args.resume is None:
         if main_process:
             _prepare_run_dir(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
@@ -621,6 +691,8 @@ def _main(argv=None) -> int:
                 print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
                       f"{steps}); stopped. Last good checkpoint: "
                       f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
+                if tb is not None:
+                    tb.close()
                 return 3
             # The snapshot before the checkpoint: a run killed between the two redoes the chunk
             # and finds its snapshot written (the same state: a resumed run equals the unbroken).

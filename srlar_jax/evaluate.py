@@ -47,6 +47,7 @@ import dataclasses
 import json
 import pathlib
 import tempfile
+import traceback
 import warnings
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -56,6 +57,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+import srlar_jax
 from srlar_jax import checkpoint, envs
 from srlar_jax.sac import SAC, SACConfig, make_sac
 
@@ -409,6 +411,20 @@ def check_video_path(path) -> pathlib.Path:
     return path
 
 
+VIDEO_INSTALL = "pip install 'srlar_jax[video]' (from a checkout: pip install -e '.[video]')"
+
+
+def check_video_dependencies() -> None:
+    """Raises `EvaluateError` with the install command if imageio or its ffmpeg plugin
+    (the optional `video` dependencies that `write_video` needs) cannot be imported."""
+    try:
+        import imageio.v2  # noqa: F401
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError as e:
+        raise EvaluateError(f"--video needs imageio with its ffmpeg plugin ({e}); install them "
+                            f"with {VIDEO_INSTALL}") from None
+
+
 def write_video(path, frames: np.ndarray, fps: float) -> pathlib.Path:
     """Writes `frames` ((F, H, W, 3) uint8, H and W even) as an H.264 MP4 at `fps`, whole or
     not at all: into a temporary file beside `path`, then renamed."""
@@ -418,7 +434,7 @@ def write_video(path, frames: np.ndarray, fps: float) -> pathlib.Path:
     frames = np.asarray(frames, np.uint8)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[1] % 2 or frames.shape[2] % 2:
         raise ValueError(f"frames must be (F, H, W, 3) with H and W even, got {frames.shape}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.mp4")
+    fd, tmp = srlar_jax.temp_file_beside(path, ".tmp.mp4")
     os.close(fd)
     try:
         # macro_block_size 2: H.264 with yuv420p needs even sizes; no resizing to 16s.
@@ -470,16 +486,36 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=None,
                    help="video frame rate (default: real time, 1 / env dt)")
+    p.add_argument("--verbose", action="store_true",
+                   help="show the dependencies' start-up messages (mujoco's \"Failed to import "
+                        "warp\", Brax's maintenance warning)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command on `argv` (default sys.argv[1:]) and returns its exit status, 2 with
+    one line on stderr for input it cannot use. Without `argv` (the command itself) a failure
+    ends the process here (`srlar_jax.end_command`)."""
+    command = argv is None
     args = _parser().parse_args(argv)
     try:
-        return _main(args)
+        status = _main(args)
     except EvaluateError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        status = 2
+    except KeyboardInterrupt:
+        if not command:
+            raise
+        print("error: interrupted", file=sys.stderr)
+        status = 130
+    except Exception:
+        if not command:
+            raise
+        traceback.print_exc()
+        status = 1
+    if command and status != 0:
+        srlar_jax.end_command(status)
+    return status
 
 
 def _main(args) -> int:
@@ -492,6 +528,7 @@ def _main(args) -> int:
         if args.fps is not None and not args.fps > 0:
             raise EvaluateError(f"--fps must be > 0, got {args.fps}")
         video = check_video_path(args.video)
+        check_video_dependencies()
     if args.run is not None:
         if args.policy_seed < 0:
             raise EvaluateError(f"--policy-seed must be >= 0, got {args.policy_seed}")

@@ -31,11 +31,12 @@ import math
 import os
 import pathlib
 import sys
-import tempfile
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
+
+import srlar_jax
 
 
 class PlotError(ValueError):
@@ -154,7 +155,7 @@ def _fmt_steps(x, _pos=None) -> str:
 
 
 def _atomic_savefig(fig, out: pathlib.Path, dpi: int) -> None:
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp.png")
+    fd, tmp = srlar_jax.temp_file_beside(out, ".tmp.png")
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi, format="png")
@@ -238,11 +239,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("run_dir", help="a run directory of `python -m srlar_jax.train`")
     p.add_argument("--out", default=None, help="the PNG to write (default RUN_DIR/curves.png)")
     p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--verbose", action="store_true",
+                   help="show the dependencies' start-up messages, which the command drops")
     args = p.parse_args(argv)
     try:
         out = plot_run(args.run_dir, args.out, dpi=args.dpi)
     except PlotError as e:
         print(f"error: {e}", file=sys.stderr)
+        if argv is None:  # the command itself
+            srlar_jax.end_command(2)
         return 2
     print(f"wrote {out}")
     return 0

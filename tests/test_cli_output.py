@@ -1,0 +1,207 @@
+"""What the commands print and how they end: one line on stderr for an error, no start-up noise
+unless --verbose, refusals before anything loads (a missing path, a missing optional
+dependency), exit statuses that background threads cannot turn into an abort; and result files
+with the umask's mode."""
+
+import importlib.util
+import os
+import pathlib
+import stat
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import srlar_jax
+from srlar_jax import checkpoint
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PRETRAINED = ROOT / "srlar_jax" / "assets" / "pretrained"
+WARP_MISSING = importlib.util.find_spec("warp") is None
+
+pytestmark = pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:RuntimeWarning")
+
+
+def _run(*args, env=None, timeout=600):
+    """`python -m <args>` from the repository root, its output as text."""
+    return subprocess.run([sys.executable, "-m", *map(str, args)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout,
+                          env={**os.environ, "MUJOCO_GL": "egl", **(env or {})})
+
+
+def _one_error_line(r, status, *names):
+    """`r` ended with `status`, wrote nothing to stdout and one line to stderr naming `names`."""
+    assert r.returncode == status, (r.returncode, r.stdout, r.stderr)
+    assert r.stdout == "", r.stdout
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    for n in names:
+        assert str(n) in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def test_a_resume_of_no_run_is_refused_in_one_line_before_pi_pre_loads(tmp_path):
+    # The recovery phase (the default) loaded the shipped pi_pre before it looked at --resume.
+    missing = tmp_path / "nonexistent"
+    _one_error_line(_run("srlar_jax.train", "--env", "hopper", "--size", "demo", "--resume",
+                         missing), 2, missing, "no run there")
+    _one_error_line(_run("srlar_jax.train", "--env", "hopper", "--size", "demo",
+                         "--retrain.pretrained", missing), 2, missing, "no such directory")
+
+
+def test_an_error_after_the_env_is_built_prints_one_line_and_verbose_shows_the_noise():
+    # A pi_pre of another env: refused once the env is built and the checkpoint is looked at,
+    # after mujoco.mjx's import (its warp prints) and Brax's model load (its warning).
+    args = ("srlar_jax.train", "--env", "hopper", "--size", "demo", "--retrain.pretrained",
+            PRETRAINED / "walker2d")
+    _one_error_line(_run(*args), 2, "walker2d", "not 'hopper'")
+    r = _run(*args, "--verbose")
+    assert r.returncode == 2, r.stderr
+    assert "Brax System, piplines and environments are not actively being maintained" in r.stderr
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
+
+
+def test_evaluate_and_plot_errors_are_one_line(tmp_path):
+    missing = tmp_path / "no-run"
+    _one_error_line(_run("srlar_jax.evaluate", "--run", missing), 2, missing)
+    r = _run("srlar_jax.evaluate", "--run", missing, "--verbose")
+    assert r.returncode == 2 and r.stderr.splitlines()[-1].startswith("error: ")
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
+    _one_error_line(_run("srlar_jax.plot", missing), 2, missing)
+
+
+def test_video_without_imageio_is_refused_before_any_work(tmp_path):
+    # A directory first on the path whose `imageio` cannot be imported, as without the extra.
+    hidden = tmp_path / "site"
+    (hidden / "imageio").mkdir(parents=True)
+    (hidden / "imageio" / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'imageio'\", name='imageio')\n")
+    path = os.pathsep.join([str(hidden), str(ROOT), os.environ.get("PYTHONPATH", "")])
+    video = tmp_path / "hopper.mp4"
+    line = _one_error_line(
+        _run("srlar_jax.evaluate", "--pretrained", "shipped", "--env", "hopper", "--video", video,
+             env={"PYTHONPATH": path}), 2,
+        "--video", "No module named 'imageio'", "pip install 'srlar_jax[video]'", ".[video]")
+    assert "srlar_jax.evaluate:" not in line and not video.exists()
+
+
+@pytest.mark.parametrize("module", ["imageio", "imageio_ffmpeg"])
+def test_check_video_dependencies_names_the_install_command(monkeypatch, module):
+    from srlar_jax import evaluate
+
+    evaluate.check_video_dependencies()  # installed here
+    monkeypatch.setitem(sys.modules, module, None)
+    if module == "imageio":
+        monkeypatch.delitem(sys.modules, "imageio.v2", raising=False)
+    with pytest.raises(evaluate.EvaluateError, match=r"pip install 'srlar_jax\[video\]'"):
+        evaluate.check_video_dependencies()
+
+
+# The command ended while cli._BackgroundCompile's thread waited in jaxlib for an XLA compile:
+# CPython ends such a daemon thread when it takes the GIL during the interpreter's shutdown,
+# through a C++ frame that cannot unwind ("FATAL: exception not rethrown", status 134).
+_ENDS_WHILE_COMPILING = """
+import sys, threading, time
+import srlar_jax
+srlar_jax.quiet_dependencies()  # as the command does: one line on stderr, nothing on stdout
+import jax, jax.numpy as jnp
+from srlar_jax import checkpoint, cli
+
+jax.config.update("jax_enable_compilation_cache", False)
+in_compile = threading.Event()
+
+def chain(x):  # unrolled: tens of seconds of XLA compile on a CPU, a fraction to trace
+    for i in range(300):
+        x = jnp.sin(x @ x.T + i)
+    return x
+
+class Program:
+    def lower(self, *args):
+        lowered = jax.jit(chain).lower(*args)
+        class Lowered:
+            def compile(self, options=None):
+                in_compile.set()
+                return lowered.compile(options)
+        return Lowered()
+
+def ends(argv):
+    cli._BackgroundCompile((Program(), (jax.ShapeDtypeStruct((64, 64), jnp.float32),)))
+    in_compile.wait()
+    time.sleep(1.0)  # inside the compile
+    if sys.argv[1] == "refused":
+        raise checkpoint.CheckpointError("cannot restore checkpoint RUN/chunk_00003: corrupt")
+    return 0
+
+cli._main = ends
+raise SystemExit(cli.main())
+"""
+
+
+@pytest.mark.parametrize("how,status", [("refused", 2), ("finished", 0)])
+def test_the_command_exits_with_its_status_while_a_compile_runs(how, status):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", _ENDS_WHILE_COMPILING, how], cwd=ROOT,
+                           capture_output=True, text=True, timeout=300, env=env)
+        assert r.returncode == status, r.stderr[-2000:]
+        assert r.stdout == ""
+        assert r.stderr.splitlines() == (
+            ["error: cannot restore checkpoint RUN/chunk_00003: corrupt"] if status else []), \
+            r.stderr[-2000:]
+
+
+@pytest.fixture
+def umask():
+    """Sets the process's umask for the test and puts the old one back."""
+    old = os.umask(0o022)
+    yield os.umask
+    os.umask(old)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_written_files_get_the_umask_mode(tmp_path, umask):
+    from srlar_jax import evaluate, plot
+
+    for mask in (0o022, 0o027, 0o002):
+        umask(mask)
+        d = tmp_path / f"u{mask:03o}"
+        d.mkdir()
+        checkpoint.write_json(d / "summary.json", {"a": 1})
+        # As a resume rewrites metrics.csv (the rows it keeps).
+        checkpoint.write_text(d / "metrics.csv",
+                              "chunk,seed,env_steps,eval/return\n1,0,10,1.0\n2,0,20,2.0\n")
+        plot.plot_run(d, d / "curves.png", dpi=20)
+        evaluate.write_video(d / "v.mp4", np.zeros((2, 16, 16, 3), np.uint8), fps=10)
+        for name in ("summary.json", "metrics.csv", "curves.png", "v.mp4"):
+            assert _mode(d / name) == 0o666 & ~mask, (name, oct(_mode(d / name)), oct(mask))
+        assert sorted(p.name for p in d.iterdir()) == [
+            "curves.png", "metrics.csv", "summary.json", "v.mp4"]  # no temporary file left
+
+
+def test_temp_file_beside_is_new_and_hidden(tmp_path):
+    fd, name = srlar_jax.temp_file_beside(tmp_path / "config.json")
+    os.close(fd)
+    fd2, name2 = srlar_jax.temp_file_beside(tmp_path / "config.json")
+    os.close(fd2)
+    assert name != name2
+    for n in (name, name2):
+        p = pathlib.Path(n)
+        assert p.parent == tmp_path and p.name.startswith(".config.json.") and p.stat().st_size == 0
+
+
+def test_library_import_keeps_the_dependencies_output():
+    # Only the commands drop the noise; `import srlar_jax` in a program of one's own does not.
+    code = ("import sys, warnings, srlar_jax\n"
+            "assert not any(type(f).__name__ == '_QuietImport' for f in sys.meta_path)\n"
+            "import mujoco.mjx\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    if WARP_MISSING:
+        assert "Failed to import warp" in r.stdout
