@@ -366,8 +366,12 @@ class _Planar(RecoveryEnv):
         v = self.forward_velocity(ps0, ps)
         return v + 1.0 - self.ctrl_cost * jnp.sum(action**2), v
 
+    def height(self, ps):
+        """Torso height, which gym's observation and OOD rule read as qpos[1]."""
+        return ps.x.pos[0, 2]
+
     def observe(self, ps):
-        pos = ps.q.at[1].set(ps.x.pos[0, 2])[1:]
+        pos = ps.q.at[1].set(self.height(ps))[1:]
         return jnp.concatenate([pos, jnp.clip(ps.qd, -10, 10)])
 
 
@@ -379,7 +383,7 @@ class Hopper(_Planar):
     spawn = (-1.273, 0.10, -1.745, 0.0, 0.0, 0.0)
 
     def is_ood(self, ps):
-        z, angle = ps.x.pos[0, 2], ps.q[2]
+        z, angle = self.height(ps), ps.q[2]
         state = jnp.concatenate([ps.q[2:], ps.qd])
         healthy = (z > 0.7) & (jnp.abs(angle) < 0.2) & jnp.all(jnp.abs(state) < 100.0)
         return ~healthy
@@ -393,7 +397,7 @@ class Walker2d(_Planar):
     spawn = (-1.273, 0.10, 1.574, -0.122, 0.0, -0.785, -0.122, 0.0, -0.785)
 
     def is_ood(self, ps):
-        z, angle = ps.x.pos[0, 2], ps.q[2]
+        z, angle = self.height(ps), ps.q[2]
         healthy = (z > 0.9) & (z < 2.0) & (jnp.abs(angle) < 0.3)
         return ~healthy
 
