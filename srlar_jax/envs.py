@@ -439,10 +439,90 @@ class AntSero(Ant):
         return q
 
 
+def _rootx_velocity(env, ps0, ps):
+    """rootx's displacement over the env step / dt: SeRO's forward velocity of the planar tasks
+    (RecoveryEnv's torso xpos lags qpos by one substep after mj_step)."""
+    return (ps.q[0] - ps0.q[0]) / env.dt
+
+
+class HalfCheetahSero(HalfCheetah):
+    """HalfCheetah on SeRO's model: gymnasium's half_cheetah.xml (Euler, dt 0.01 x 5 frames)
+    with SeRO's back thigh, range -0.52..2.094 rad and gear 150 (gymnasium: -0.52..1.05, 120).
+    Normal reset: qpos0 + U(-0.1, 0.1), qvel N(0, 0.1^2). Recovery spawn: SeRO's pose exactly
+    (rootz -0.5, rooty -165 degrees, back thigh 60 degrees), qvel N(0, 0.1^2)
+    (SeRO's HalfCheetahNormalEnv and HalfCheetahOODEnv)."""
+
+    xml = "gymnasium/half_cheetah.xml"
+    model_name = "sero"
+    # At 4 iterations / 4 line-search steps MJX follows native MuJoCo at its defaults exactly as
+    # MJX at the defaults (100 / 50) does, 30 random-action steps from the spawn and from a
+    # normal reset; 2 / 4 does not (experiments/results/2026-12-21-sero-models).
+    mjx_opt = {"iterations": 4, "ls_iterations": 4}
+    rest_spawn_on_floor = False
+    bthigh_range = (-0.52, 2.094)  # radians, as the file
+    bthigh_gear = 150.0
+    spawn = (0.0, -0.5, -2.879790833, 1.047196667, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def edit_model(self, spec):
+        spec.joint("bthigh").range = list(self.bthigh_range)
+        spec.actuator("bthigh").gear[0] = self.bthigh_gear
+
+    def recovery_qpos(self):
+        return np.array(self.spawn, np.float64)
+
+    forward_velocity = _rootx_velocity
+
+
+class _PlanarSero(_Planar):
+    """Hopper and Walker2d on gymnasium's v5 files (RK4, dt 0.002 x 4 frames), whose rootz has
+    ref 1.25 as gym's: qpos[1] is the torso height, and SeRO's spawn qpos applies as it is.
+    Normal reset: qpos0 + U(-5e-3, 5e-3), qvel U(-5e-3, 5e-3); recovery spawn: SeRO's pose
+    exactly, at rest."""
+
+    model_name = "sero"
+    rest_spawn_on_floor = False
+
+    def height(self, ps):
+        return ps.q[1]
+
+    def recovery_qpos(self):
+        return np.array(self.spawn, np.float64)
+
+    forward_velocity = _rootx_velocity
+
+
+class HopperSero(_PlanarSero, Hopper):
+    """Hopper on SeRO's model: gymnasium's hopper.xml as it is. SeRO's hopper.xml compiles to
+    the same model (body geoms colliding with each other too, condim 1 among them, margin
+    0.001); only the foot's body frame sits elsewhere, which moves no joint, geom or inertia."""
+
+    xml = "gymnasium/hopper.xml"
+    # As HalfCheetahSero's: 4 / 4 follows native MuJoCo as MJX at the defaults does, 2 / 4 not.
+    mjx_opt = {"iterations": 4, "ls_iterations": 4}
+    spawn = (-1.27287638, 0.10, -1.745327778, 0.0, 0.0, 0.0)
+
+
+class Walker2dSero(_PlanarSero, Walker2d):
+    """Walker2d on SeRO's model: gymnasium's walker2d.xml with SeRO's thigh ranges, -30..0
+    degrees on both legs (gymnasium: -150..0)."""
+
+    xml = "gymnasium/walker2d.xml"
+    # 8 / 8 follows native MuJoCo as MJX at the defaults does; 4 / 4 strays from the spawn.
+    mjx_opt = {"iterations": 8, "ls_iterations": 8}
+    thigh_ranges = {"thigh_joint": (-30.0, 0.0), "thigh_left_joint": (-30.0, 0.0)}
+    spawn = (-1.27287638, 0.10, 1.5740085, -0.122172944, 0.0, -0.7853975, -0.122172944, 0.0,
+             -0.7853975)
+
+    def edit_model(self, spec):
+        _set_joint_ranges(spec, self.thigh_ranges)
+
+
 # name -> model -> class
 _REGISTRY: dict[str, dict[str, Callable[..., RecoveryEnv]]] = {
-    "ant": {"sero": AntSero, "brax": Ant}, "halfcheetah": {"brax": HalfCheetah},
-    "hopper": {"brax": Hopper}, "walker2d": {"brax": Walker2d}}
+    "ant": {"sero": AntSero, "brax": Ant},
+    "halfcheetah": {"sero": HalfCheetahSero, "brax": HalfCheetah},
+    "hopper": {"sero": HopperSero, "brax": Hopper},
+    "walker2d": {"sero": Walker2dSero, "brax": Walker2d}}
 
 
 def known_envs() -> tuple[str, ...]:
