@@ -24,9 +24,13 @@ def _collides_with_floor(model: mujoco.MjModel) -> np.ndarray:
     return np.delete(hit, f)
 
 
-@pytest.mark.parametrize("name", envs.TASKS)
-def test_every_body_geom_collides_with_the_floor(name):
-    env = envs.make(name, "train")
+# Every task on each of its models.
+TASK_MODELS = [(name, model) for name in envs.TASKS for model in envs.models(name)]
+
+
+@pytest.mark.parametrize("name,model", TASK_MODELS)
+def test_every_body_geom_collides_with_the_floor(name, model):
+    env = envs.make(name, "train", model=model)
     assert _collides_with_floor(env.mj_model).all()
 
 
@@ -40,37 +44,98 @@ def test_brax_bundled_ant_does_not_collide():
     assert not _collides_with_floor(model).all()
 
 
+ROLLOUT_STEPS = 200
+
+
 @functools.lru_cache(maxsize=None)
-def _zero_action_rollout(name, steps=200):
-    env = envs.make(name, "recover")
+def _rollout_program(name, model):
+    """The recovery env and a jitted rollout of it from a reset under a given action sequence
+    (ROLLOUT_STEPS actions): one compile per env, which the zero-action and the random-action
+    tests share."""
+    env = envs.make(name, "recover", model=model)
 
     @jax.jit
-    def run(key):
+    def run(key, actions):
         state = env.reset(key)
 
-        def one(s, _):
-            s = env.step(s, jnp.zeros(env.action_size))
+        def one(s, a):
+            s = env.step(s, a)
             out = dict(low=env.lowest_point(s.pipeline_state), reward=s.reward,
                        true_reward=s.metrics["true_reward"], ood=s.metrics["ood"],
-                       done=s.done, finite=jnp.all(jnp.isfinite(s.pipeline_state.q)))
+                       done=s.done, finite=jnp.all(jnp.isfinite(s.pipeline_state.q)),
+                       q=s.pipeline_state.q, qd=s.pipeline_state.qd, obs=s.obs,
+                       x=s.pipeline_state.x.pos[0, 0])
             return s, out
 
-        s0_low = env.lowest_point(state.pipeline_state)
-        _, traj = jax.lax.scan(one, state, None, length=steps)
-        return s0_low, traj
+        ps = state.pipeline_state
+        start = dict(low=env.lowest_point(ps), q=ps.q, qd=ps.qd, x=ps.x.pos[0, 0],
+                     ood=state.metrics["ood"], returned=state.info["returned"])
+        _, traj = jax.lax.scan(one, state, actions)
+        return start, traj
 
-    return jax.device_get(run(jax.random.PRNGKey(0)))
+    return env, run
 
 
-@pytest.mark.parametrize("name", envs.TASKS)
-def test_spawn_pose_rests_on_the_floor_and_stays_finite(name):
-    s0_low, traj = _zero_action_rollout(name)
-    # The spawn pose touches the floor without interpenetration ...
-    assert 0.0 <= s0_low < 0.01
+@functools.lru_cache(maxsize=None)
+def _zero_action_rollout(name, model=None):
+    """(start, trajectory) of the recovery env under zero actions."""
+    env, run = _rollout_program(name, model or envs.default_model(name))
+    return jax.device_get(run(jax.random.PRNGKey(0), jnp.zeros((ROLLOUT_STEPS, env.action_size))))
+
+
+@pytest.mark.parametrize("name,model", TASK_MODELS)
+def test_spawn_pose_rests_on_the_floor_and_stays_finite(name, model):
+    start, traj = _zero_action_rollout(name, model)
+    s0_low = start["low"]
+    # The spawn pose touches the floor without interpenetration (SeRO's poses, placed as
+    # SeRO places them, start up to a few centimetres above it) ...
+    rested = envs.make(name, "recover", model=model).rest_spawn_on_floor
+    assert 0.0 <= s0_low < (0.01 if rested else 0.05), s0_low
     # ... and the body stays on (not in, not through) the floor, finite, for 200 steps.
     assert traj["finite"].all()
     assert traj["low"].min() > -PENETRATION_TOL, traj["low"].min()
     assert traj["low"].max() < 1.0
+
+
+# Max |qpos| difference allowed between the env's MJX step (float32, the env's solver
+# settings) and native MuJoCo (float64, the model file's settings) over NATIVE_STEPS
+# random-action env steps from the spawn. Mostly float32 rounding grown by the contacts, most
+# in HalfCheetah's Euler steps of 0.01 s (MJX in float64 follows native MuJoCo there to 1e-10
+# over 30 steps; in float32, under other actions, to 9e-3 at step 20:
+# experiments/results/2026-12-21-sero-models). The brax Ant's MJX solver (1 Newton
+# iteration, no Euler damping) is far from converged, so its path leaves native MuJoCo's
+# (0.65 at step 20; 0.14 with the same settings natively): there the check bounds gross
+# errors only.
+NATIVE_STEPS = 20
+NATIVE_TOL = {("ant", "sero"): 1e-3, ("ant", "brax"): 1.0,
+              ("halfcheetah", "sero"): 0.02, ("halfcheetah", "brax"): 0.02,
+              ("hopper", "sero"): 1e-5, ("hopper", "brax"): 1e-5,
+              ("walker2d", "sero"): 1e-4, ("walker2d", "brax"): 1e-4}
+
+
+@functools.lru_cache(maxsize=None)
+def _random_action_rollout(name, model):
+    """(env, actions, start, trajectory) of the recovery env under uniform random actions."""
+    env, run = _rollout_program(name, model)
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (ROLLOUT_STEPS, env.action_size),
+                                 minval=-1, maxval=1)
+    start, traj = jax.device_get(run(jax.random.PRNGKey(1), actions))
+    return env, np.asarray(actions, np.float64), start, traj
+
+
+@pytest.mark.parametrize("name,model", TASK_MODELS)
+def test_mjx_step_follows_native_mujoco_on_the_envs_model(name, model):
+    env, actions, start, traj = _random_action_rollout(name, model)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = start["q"], start["qd"]
+    err = []
+    for a, q in zip(actions[:NATIVE_STEPS], traj["q"]):
+        d.ctrl[:] = a
+        for _ in range(env._n_frames):
+            mujoco.mj_step(m, d)
+        err.append(np.abs(q - d.qpos).max())
+    assert max(err) < NATIVE_TOL[name, model], err
 
 
 def test_flipped_ant_under_zero_action_earns_zero_but_records_true_reward():
@@ -82,15 +147,16 @@ def test_flipped_ant_under_zero_action_earns_zero_but_records_true_reward():
     assert not traj["done"].any()  # never returned, so OOD does not end the episode
 
 
-@pytest.mark.parametrize("name", envs.TASKS)
-def test_normal_resets_in_distribution_and_recovery_resets_ood(name):
+@pytest.mark.parametrize("name,model", TASK_MODELS)
+def test_normal_resets_in_distribution_and_recovery_resets_ood(name, model):
     keys = jax.random.split(jax.random.PRNGKey(1), 64)
-    normal = jax.jit(jax.vmap(envs.make(name, "train").reset))(keys)
-    recover = jax.jit(jax.vmap(envs.make(name, "recover").reset))(keys)
+    normal = jax.jit(jax.vmap(envs.make(name, "train", model=model).reset))(keys)
     assert np.all(np.asarray(normal.metrics["ood"]) == 0)
     assert np.all(np.asarray(normal.info["returned"]) == 1)
-    assert np.all(np.asarray(recover.metrics["ood"]) == 1)
-    assert np.all(np.asarray(recover.info["returned"]) == 0)
+    # The recovery reset's only noise is HalfCheetah's velocity: the rollouts' resets (two
+    # keys, no compile of their own) stand for it.
+    for start in (_zero_action_rollout(name, model)[0], _random_action_rollout(name, model)[2]):
+        assert start["ood"] == 1 and start["returned"] == 0
 
 
 def test_ant_ood_predicate_on_orientations():
@@ -124,8 +190,8 @@ def test_halfcheetah_ood_wraps_the_pitch():
 def test_halfcheetah_spawn_is_seros_pose():
     # SeRO's HalfCheetahOODEnv.init_qpos (rootx, rootz, rooty, bthigh, ...): on its back at
     # rooty -165 degrees with the back thigh bent to 60 degrees, every other joint straight;
-    # only the root height is ours (rested on the floor).
-    q = np.asarray(envs.make("halfcheetah", "recover")._spawn_q, np.float64)
+    # on the brax model only the root height is ours (rested on the floor).
+    q = np.asarray(envs.make("halfcheetah", "recover", model="brax")._spawn_q, np.float64)
     np.testing.assert_allclose(q[2:], np.deg2rad([-165.0, 60.0, 0, 0, 0, 0, 0]), atol=1e-6)
     assert q[0] == 0.0
 
@@ -159,6 +225,119 @@ def test_halfcheetah_mass_is_gyms_without_settotalmass():
     np.testing.assert_allclose(ours.body_mass, scale * unscaled.body_mass, rtol=1e-14)
     np.testing.assert_allclose(ours.body_inertia, scale * unscaled.body_inertia, rtol=1e-14)
     np.testing.assert_allclose(ours.body_ipos, unscaled.body_ipos, rtol=1e-14, atol=1e-16)
+
+
+# ---------------------------------------------------------------------------------------------
+# SeRO's models: gymnasium's files with SeRO's values, SeRO's resets, rewards and OOD rules
+# (sero-baseline-facts.md).
+
+_DEG = np.pi / 180
+# The entries of gymnasium's compiled models that SeRO's files change, (MjModel array, joint
+# or actuator) -> SeRO's value; every other entry of SERO_FIELDS must stay gymnasium's.
+SERO_EDITS = {
+    "ant": {("jnt_range", "ankle_1"): [0, 70 * _DEG], ("jnt_range", "ankle_2"): [-70 * _DEG, 0],
+            ("jnt_range", "ankle_3"): [-70 * _DEG, 0], ("jnt_range", "ankle_4"): [0, 70 * _DEG]},
+    "halfcheetah": {("jnt_range", "bthigh"): [-0.52, 2.094],
+                    ("actuator_gear", "bthigh"): [150, 0, 0, 0, 0, 0]},
+    "hopper": {},
+    "walker2d": {("jnt_range", "thigh_joint"): [-30 * _DEG, 0],
+                 ("jnt_range", "thigh_left_joint"): [-30 * _DEG, 0]},
+}
+SERO_FIELDS = ("body_pos", "body_quat", "body_mass", "body_inertia", "geom_type", "geom_size",
+               "geom_contype", "geom_conaffinity", "geom_condim", "geom_margin", "geom_friction",
+               "jnt_range", "jnt_axis", "jnt_stiffness", "dof_damping", "dof_armature",
+               "actuator_gear", "actuator_ctrlrange")
+# (integrator, timestep, frames per env step) of SeRO's files and envs.
+SERO_PHYSICS = {"ant": ("RK4", 0.01, 5), "halfcheetah": ("EULER", 0.01, 5),
+                "hopper": ("RK4", 0.002, 4), "walker2d": ("RK4", 0.002, 4)}
+# SeRO's OOD envs' init_qpos, the recovery spawns.
+SERO_SPAWNS = {
+    "ant": [0, 0, 0.25, 0, 1, 0, 0] + [0] * 8,
+    "halfcheetah": [0, -0.5, -2.879790833, 1.047196667, 0, 0, 0, 0, 0],
+    "hopper": [-1.27287638, 0.10, -1.745327778, 0, 0, 0],
+    "walker2d": [-1.27287638, 0.10, 1.5740085, -0.122172944, 0, -0.7853975, -0.122172944, 0,
+                 -0.7853975]}
+
+
+@pytest.mark.parametrize("name", envs.TASKS)
+def test_sero_models_are_gymnasiums_files_with_seros_values(name):
+    env = envs.make(name, "train", model="sero")
+    ours = env.mj_model
+    gym = mujoco.MjModel.from_xml_path(str(envs.ASSETS / env.xml))
+    gym.jnt_range[gym.jnt_limited == 0] = [-np.inf, np.inf]  # as Brax's load_model writes them
+    for field in SERO_FIELDS:
+        want = getattr(gym, field).copy()
+        for (f, element), value in SERO_EDITS[name].items():
+            if f == field:
+                want[(ours.joint if f.startswith("jnt") else ours.actuator)(element).id] = value
+        np.testing.assert_allclose(getattr(ours, field), want, rtol=0, atol=1e-12, err_msg=field)
+    integrator, dt, frames = SERO_PHYSICS[name]
+    assert ours.opt.integrator == getattr(mujoco.mjtIntegrator, f"mjINT_{integrator}")
+    assert (ours.opt.timestep, env._n_frames) == (dt, frames)
+    # MuJoCo's default solver, which SeRO ran (Newton, 100 iterations).
+    assert ours.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON and ours.opt.iterations == 100
+    body = ours.geom_type != int(mujoco.mjtGeom.mjGEOM_PLANE)
+    if name == "ant":
+        assert np.all(ours.geom_margin == 0.01)
+    if name == "halfcheetah":
+        assert abs(ours.body_mass.sum() - 14.0) < 1e-9  # settotalmass="14"
+    if name == "hopper":  # body geoms collide with each other too, frictionless among them
+        assert np.all(ours.geom_conaffinity[body] == 1) and np.all(ours.geom_condim[body] == 1)
+
+
+@pytest.mark.parametrize("name", envs.TASKS)
+def test_sero_spawns_are_seros_poses_and_normal_resets_start_from_qpos0(name):
+    env = envs.make(name, "recover", model="sero")
+    np.testing.assert_array_equal(env._spawn_q, np.float32(SERO_SPAWNS[name]))
+    np.testing.assert_array_equal(env._init_q, env.mj_model.qpos0)
+    if name in ("hopper", "walker2d"):
+        # gymnasium's rootz has ref 1.25, as gym's: qpos[1] is the torso height, which SeRO's
+        # spawn, observation and OOD rule mean by it.
+        d = mujoco.MjData(env.mj_model)
+        d.qpos[:] = SERO_SPAWNS[name]
+        mujoco.mj_kinematics(env.mj_model, d)
+        assert abs(d.xpos[env.mj_model.body("torso").id, 2] - 0.10) < 1e-12
+        assert env._init_q[1] == 1.25
+
+
+@pytest.mark.parametrize("name", envs.TASKS)
+def test_sero_rewards_observations_and_ood_are_seros_formulas(name):
+    # SeRO's env code (envs/*_ood.py) recomputed from the recovery env's random-action
+    # trajectory: the true reward, the observation (the Ant's without its 84 contact forces,
+    # zeros under SeRO's MuJoCo) and the OOD test.
+    env, a, start, traj = _random_action_rollout(name, "sero")
+    q, qd = np.asarray(traj["q"], np.float64), np.asarray(traj["qd"], np.float64)
+    # SeRO's forward velocity: the torso's xpos for the Ant (get_body_com, which lags qpos by
+    # a substep after mj_step, as Brax's x.pos does), rootx (qpos[0]) for the others.
+    x0, x = (start["x"], traj["x"]) if name == "ant" else (start["q"][0], q[:, 0])
+    v = np.diff(np.concatenate([[x0], x])) / env.dt
+    ctrl = (a**2).sum(-1)
+    if name == "ant":
+        reward, obs = v + 1 - 0.5 * ctrl, np.concatenate([q[:, 2:], qd], 1)
+        w, x, y, z = q[:, 3:7].T
+        up = (w * w - x * x - y * y + z * z) / (w * w + x * x + y * y + z * z)
+        ood = ~((q[:, 2] >= 0.2) & (q[:, 2] <= 1.5)) | (up < 0)  # |roll| > pi/2
+    elif name == "halfcheetah":
+        pitch = q[:, 2] + np.where(q[:, 2] < -np.pi, 2 * np.pi, 0)
+        pitch -= np.where(pitch > np.pi, 2 * np.pi, 0)
+        reward = v - 0.1 * ctrl
+        obs = np.concatenate([q[:, 1:2], pitch[:, None], q[:, 3:], qd], 1)
+        ood = np.abs(pitch) > np.pi / 2
+        assert np.abs(start["qd"]).max() > 0  # velocity noise at the spawn
+    else:
+        reward = v + 1 - 1e-3 * ctrl
+        obs = np.concatenate([q[:, 1:], np.clip(qd, -10, 10)], 1)
+        h, ang = q[:, 1], q[:, 2]
+        if name == "hopper":
+            s = np.concatenate([q, qd], 1)
+            ood = ~(np.isfinite(s).all(1) & (np.abs(s[:, 2:]) < 100).all(1) & (h > 0.7)
+                    & (np.abs(ang) < 0.2))
+        else:
+            ood = ~((h > 0.9) & (h < 2.0) & (ang > -0.3) & (ang < 0.3))
+        assert not np.any(start["qd"])  # SeRO's planar spawns start at rest
+    np.testing.assert_allclose(traj["true_reward"], reward, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(traj["obs"], obs, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(traj["ood"] > 0, ood)
 
 
 def _step(env, state):
