@@ -285,8 +285,12 @@ class Ant(RecoveryEnv):
         q[3:7] = [0.0, 1.0, 0.0, 0.0]  # 180-degree roll about x
         return q
 
+    def height(self, ps):
+        """The torso height the OOD rule reads."""
+        return ps.x.pos[0, 2]
+
     def is_ood(self, ps):
-        z = ps.x.pos[0, 2]
+        z = self.height(ps)
         flipped = _quat_up_z(ps.q[3:7]) < 0.0
         return (z < self.healthy_z[0]) | (z > self.healthy_z[1]) | flipped
 
@@ -410,11 +414,11 @@ def _set_joint_ranges(spec: mujoco.MjSpec, degrees: dict[str, tuple[float, float
 
 
 class AntSero(Ant):
-    """Ant on SeRO's model: gymnasium's ant.xml (RK4, dt 0.01 x 5 frames, geom margin 0.01,
-    MuJoCo's default solver) with SeRO's ankle ranges, 0..70 / -70..0 degrees (gymnasium's
-    are 30..70 / -70..-30). Normal reset: qpos0 (torso z 0.75, legs flat) + U(-0.1, 0.1) on
-    positions and N(0, 0.1^2) on velocities. Recovery spawn: qpos0 rolled 180 degrees about x,
-    torso z 0.25, no noise (SeRO's AntNormalEnv and AntOODEnv)."""
+    """Ant on SeRO's model: gymnasium's ant.xml (RK4, dt 0.01 x 5 frames, geom margin 0.01)
+    with SeRO's ankle ranges, 0..70 / -70..0 degrees (gymnasium's are 30..70 / -70..-30). Normal
+    reset: qpos0 (torso z 0.75, legs flat) + U(-0.1, 0.1) on positions and N(0, 0.1^2) on
+    velocities. Recovery spawn: qpos0 rolled 180 degrees about x, torso z 0.25, no noise. The
+    OOD rule reads the height from qpos[2] (SeRO's AntNormalEnv and AntOODEnv)."""
 
     xml = "gymnasium/ant.xml"
     model_name = "sero"
@@ -437,6 +441,9 @@ class AntSero(Ant):
         q[2] = 0.25
         q[3:7] = [0.0, 1.0, 0.0, 0.0]
         return q
+
+    def height(self, ps):
+        return ps.q[2]
 
 
 def _rootx_velocity(env, ps0, ps):

@@ -159,8 +159,9 @@ def test_normal_resets_in_distribution_and_recovery_resets_ood(name, model):
         assert start["ood"] == 1 and start["returned"] == 0
 
 
-def test_ant_ood_predicate_on_orientations():
-    env = envs.make("ant", "train")
+@pytest.mark.parametrize("model", envs.MODELS)
+def test_ant_ood_predicate_on_orientations(model):
+    env = envs.make("ant", "train", model=model)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     ps = state.pipeline_state
 
@@ -174,9 +175,12 @@ def test_ant_ood_predicate_on_orientations():
         for axis in ([1, 0, 0], [0, 1, 0]):
             assert bool(env.is_ood(with_quat(angle, axis))) == ood, (angle, axis)
     # Height rule: torso below 0.2 or above 1.5 is OOD.
-    low = ps.replace(x=ps.x.replace(pos=x_pos.at[0, 2].set(0.1)))
-    high = ps.replace(x=ps.x.replace(pos=x_pos.at[0, 2].set(1.6)))
-    assert bool(env.is_ood(low)) and bool(env.is_ood(high))
+    # (The brax model reads the torso's position, the sero model qpos[2], as SeRO does.)
+    def at_height(z):
+        return ps.replace(x=ps.x.replace(pos=x_pos.at[0, 2].set(z)), q=ps.q.at[2].set(z))
+
+    assert bool(env.is_ood(at_height(0.1))) and bool(env.is_ood(at_height(1.6)))
+    assert not bool(env.is_ood(at_height(0.5)))
 
 
 def test_halfcheetah_ood_wraps_the_pitch():
