@@ -54,7 +54,7 @@ def test_an_error_after_the_env_is_built_prints_one_line_and_verbose_shows_the_n
     # A pi_pre of another env: refused once the env is built and the checkpoint is looked at,
     # after mujoco.mjx's import (its warp prints) and Brax's model load (its warning).
     args = ("srlar_jax.train", "--env", "hopper", "--size", "demo", "--retrain.pretrained",
-            PRETRAINED / "walker2d")
+            PRETRAINED / "brax" / "walker2d", "--model", "brax")
     _one_error_line(_run(*args), 2, "walker2d", "not 'hopper'")
     r = _run(*args, "--verbose")
     assert r.returncode == 2, r.stderr

@@ -141,7 +141,7 @@ def test_plot_refuses_bad_input_with_exit_2(tmp_path):
 
 @pytest.fixture(scope="module")
 def shipped_hopper():
-    pol = evaluate.load_pretrained_policy("shipped", "hopper")
+    pol = evaluate.load_pretrained_policy("shipped", "hopper", model="brax")
     env = evaluate.make_env(pol, "recover", STEPS)
     traj = evaluate.rollout(env, pol.sac, pol.policy_params, pol.normalizer,
                             jax.random.PRNGKey(0), num_steps=STEPS, num_episodes=1)
@@ -224,7 +224,7 @@ def test_write_video_reads_back_with_every_frame(tmp_path, hopper_frames):
 def _fake_run(path: pathlib.Path, env_name="hopper", policy_env="hopper", seeds=2):
     """A run directory as the trainer leaves it (config.json + policy/), with tiny random
     networks for `policy_env`'s sizes and config.json naming `env_name`."""
-    obs, act = evaluate._env_sizes(policy_env)
+    obs, act = evaluate._env_sizes(policy_env, "brax")  # config.json names no model: brax
     sac = make_sac(obs, act, TINY_SAC)
     states = jax.vmap(sac.init)(jax.random.split(jax.random.PRNGKey(1), seeds))
     path.mkdir(parents=True)
