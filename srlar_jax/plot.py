@@ -8,9 +8,11 @@ it) one panel per figure, against env steps per seed, each with the seeds' mean,
 standard deviation over the seeds and every seed as a thin line:
 
 - eval return (in the recovery phase the OOD reward is 0, the paper's scoring; the return with
-  the task reward is drawn dashed beside it),
+  the task reward in OOD states too is drawn dashed beside it),
 - the recovery figures (recovery phase only): fraction of eval episodes that returned to the
   training distribution, steps to return, return over pi_pre's normal-env return,
+- the method's own figures: SRL-AR's aux reward, encoder loss and the share of labelled rows
+  in the positive bins B+; SeRO's uncertainty u(s); the KL to pi_pre,
 - SAC's diagnostics: mean Q, temperature alpha (log scale), policy entropy.
 
 Only the panels whose columns the CSV has are drawn. From a notebook:
@@ -49,6 +51,16 @@ class Panel(NamedTuple):
     ylabel: str = ""
     log_y: bool = False
     recovery_only: bool = False  # a training-phase run has these columns, but constant
+    fraction: bool = False  # drawn on a fixed [0, 1] axis
+
+
+# What each series is, as the legends and the README name it.
+LABELS = {
+    "eval/return": "task reward, 0 in OOD states (the paper's score)",
+    "eval/true_return": "task reward in OOD states too",
+    "retrain/aux_reward": "r_aux of Eq. 2, batch mean",
+    "retrain/aux_reward_applied": "r_aux added to the reward (OOD rows)",
+}
 
 
 def panels(phase: str | None) -> tuple[Panel, ...]:
@@ -59,11 +71,18 @@ def panels(phase: str | None) -> tuple[Panel, ...]:
     every = (
         ret,
         Panel("returned to the training distribution", ("eval/returned_fraction",),
-              "fraction of eval episodes", recovery_only=True),
+              "fraction of eval episodes", recovery_only=True, fraction=True),
         Panel("steps to return (episodes that returned)", ("eval/steps_to_return",), "env steps",
               recovery_only=True),
         Panel("return / pi_pre's return", ("eval/return_ratio_to_pretrained",), "ratio",
               recovery_only=True),
+        Panel("SRL-AR: aux reward (Eq. 2)", ("retrain/aux_reward", "retrain/aux_reward_applied"),
+              "reward per step", recovery_only=True),
+        Panel("SRL-AR: encoder loss (Eq. 1)", ("encoder/loss",), "loss", recovery_only=True),
+        Panel("SRL-AR: labelled rows in B+", ("retrain/positive_fraction",), "fraction",
+              recovery_only=True, fraction=True),
+        Panel("SeRO: uncertainty u(s)", ("sero/uncertainty",), "u(s), batch mean"),
+        Panel("KL to pi_pre (Eq. 3)", ("sac/kl_to_pretrained",), "nats", recovery_only=True),
         Panel("SAC: mean Q", ("sac/q_mean",), "Q"),
         Panel("SAC: temperature alpha", ("sac/alpha",), "alpha", log_y=True),
         Panel("SAC: policy entropy", ("sac/entropy",), "entropy"),
@@ -170,16 +189,35 @@ def plot_run(run_dir, out=None, *, dpi: int = 110) -> pathlib.Path:
     RUN_DIR/curves.png) and returns its path. Raises `PlotError` for a missing run directory,
     a missing or empty metrics.csv, a CSV with none of the plotted columns, or an `out` whose
     directory does not exist."""
+    run_dir = pathlib.Path(run_dir)
+    out = pathlib.Path(out) if out is not None else run_dir / "curves.png"
+    fig = figure(run_dir)
+    if not out.parent.is_dir():
+        raise PlotError(f"cannot write {out}: directory {out.parent} does not exist")
+    if out.is_dir():
+        raise PlotError(f"cannot write {out}: it is a directory")
+    _atomic_savefig(fig, out, dpi)
+    return out
+
+
+# One line per term the panels use, written in the figure's spare panel.
+GLOSSARY = (
+    ("eval/returned_fraction", "returned: the episode reached the training distribution"),
+    ("eval/steps_to_return", "steps to return: mean over the episodes that returned"),
+    ("eval/return_ratio_to_pretrained", "ratio: eval return / pi_pre's normal-env return"),
+    ("retrain/positive_fraction", "B+: the top return bins of Eq. 1 (the positives)"),
+    ("sero/uncertainty", "u(s): SeRO's MC-dropout uncertainty in [0, 1]"),
+)
+
+
+def figure(run_dir):
+    """The learning curves of the run in `run_dir` as a matplotlib Figure (Agg canvas); raises
+    `PlotError` as `plot_run` does."""
     from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter
 
     run_dir = pathlib.Path(run_dir)
     metrics = load_metrics(run_dir)
-    out = pathlib.Path(out) if out is not None else run_dir / "curves.png"
-    if not out.parent.is_dir():
-        raise PlotError(f"cannot write {out}: directory {out.parent} does not exist")
-    if out.is_dir():
-        raise PlotError(f"cannot write {out}: it is a directory")
     title, phase = _run_title(run_dir)
     metrics = _mask_no_return(metrics)
     n_seeds = len(np.unique(metrics.get("seed", np.zeros(1))))
@@ -191,8 +229,11 @@ def plot_run(run_dir, out=None, *, dpi: int = 110) -> pathlib.Path:
         raise PlotError(f"{run_dir / 'metrics.csv'} has none of the plotted columns "
                         f"({', '.join(wanted)})")
 
-    ncols = min(4, len(shown))
-    nrows = math.ceil(len(shown) / ncols)
+    notes = [line for col, line in GLOSSARY if col in metrics and any(
+        col in p.columns for p in shown)]
+    slots = len(shown) + bool(notes)  # a spare panel holds the glossary
+    ncols = min(4, slots)
+    nrows = math.ceil(slots / ncols)
     fig = Figure(figsize=(4.2 * ncols, 3.3 * nrows + 0.5), layout="constrained")
     fig.suptitle(title, fontsize=11)
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
@@ -202,7 +243,7 @@ def plot_run(run_dir, out=None, *, dpi: int = 110) -> pathlib.Path:
             if not len(x):
                 continue
             color = f"C{i}"
-            label = col.split("/", 1)[-1]
+            label = LABELS.get(col, col.split("/", 1)[-1])
             if len(per_seed) > 1:
                 for sx, sy in per_seed.values():
                     ax.plot(sx, sy, color=color, lw=0.6, alpha=0.35)
@@ -222,15 +263,23 @@ def plot_run(run_dir, out=None, *, dpi: int = 110) -> pathlib.Path:
         y = metrics[panel.columns[0]][np.isfinite(metrics[panel.columns[0]])]
         if panel.log_y and len(y) and y.min() > 0 and y.max() > 20 * y.min():
             ax.set_yscale("log")
+        if panel.fraction:
+            ax.set_ylim(-0.02, 1.02)
+        elif len(y) and np.ptp(y) == 0:  # a constant series: 0 at the bottom, else centred
+            c, half = y[0], max(abs(y[0]), 1.0) * 0.05
+            ax.set_ylim(*((-0.02, 1.02) if c == 0 else (c - half, c + half)))
         ax.xaxis.set_major_formatter(FuncFormatter(_fmt_steps))
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
         if len(panel.columns) > 1:
             ax.legend(fontsize=7, loc="best")
-    for ax in axes[len(shown):]:
-        ax.set_visible(False)
-    _atomic_savefig(fig, out, dpi)
-    return out
+    spare = axes[len(shown):]
+    for ax in spare:
+        ax.set_axis_off()
+    if notes and len(spare):
+        spare[0].text(0.0, 1.0, "\n".join(notes), ha="left", va="top", fontsize=8,
+                      wrap=True, transform=spare[0].transAxes)
+    return fig
 
 
 def main(argv: Sequence[str] | None = None) -> int:

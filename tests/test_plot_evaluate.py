@@ -290,3 +290,35 @@ def test_evaluate_cli_refuses_bad_input_with_exit_2(tmp_path):
     _fake_run(other, env_name="walker2d", policy_env="hopper", seeds=1)
     _assert_usage_error(_cli("srlar_jax.evaluate", "--run", other), other / "policy",
                         "does not fit env 'walker2d'")
+
+
+def test_plot_fractions_on_fixed_axes_labels_explained_and_method_panels(tmp_path):
+    run = tmp_path / "run"
+    _write_metrics(run, seeds=1, chunks=3)
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    extra = {"retrain/aux_reward": 0.3, "retrain/aux_reward_applied": 0.1, "encoder/loss": 2.0,
+             "retrain/positive_fraction": 0.25, "sac/kl_to_pretrained": 0.5}
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) + list(extra))
+        w.writeheader()
+        for r in rows:  # no eval episode returned: the fraction is 0 throughout
+            w.writerow({**r, **extra, "eval/returned_fraction": 0.0})
+    (run / "config.json").write_text(json.dumps(
+        {"config": {"env": "ant", "phase": "recover", "num_seeds": 1,
+                    "retrain": {"method": "srlar"}}}))
+    fig = plot.figure(run)
+    axes = {ax.get_title(): ax for ax in fig.axes if ax.get_title()}
+    assert axes["returned to the training distribution"].get_ylim() == (-0.02, 1.02)
+    assert axes["SRL-AR: labelled rows in B+"].get_ylim() == (-0.02, 1.02)
+    for title in ("SRL-AR: aux reward (Eq. 2)", "SRL-AR: encoder loss (Eq. 1)",
+                  "KL to pi_pre (Eq. 3)"):
+        assert title in axes
+    assert "SeRO: uncertainty u(s)" not in axes  # no sero/uncertainty column
+    legend = [t.get_text() for t in axes["eval return (OOD reward 0)"].get_legend().get_texts()]
+    assert legend == [plot.LABELS["eval/return"], plot.LABELS["eval/true_return"]]
+    texts = "\n".join(t.get_text() for ax in fig.axes for t in ax.texts)
+    assert "ratio: eval return / pi_pre's normal-env return" in texts
+    assert "B+:" in texts
+    # A constant series gets a range around its value, not matplotlib's +-0.04 about it.
+    lo, hi = axes["SRL-AR: encoder loss (Eq. 1)"].get_ylim()
+    assert lo < 2.0 < hi and hi - lo > 0.15
