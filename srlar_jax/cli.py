@@ -41,16 +41,21 @@ from srlar_jax.config import Config, ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
-class Args:
-    """Train SAC in the training phase (normal env) or the recovery phase of a task."""
+class Preset:
+    """The preset the config's defaults come from."""
 
-    config: Annotated[Config, tyro.conf.arg(name="")]
     size: Literal["auto"] | config_lib.Size = "auto"
     """Preset size: full (GPU), demo (a CPU run of minutes) or auto (full iff a GPU/TPU is found)."""
     protocol: config_lib.Protocol = "paper"
     """Preset protocol: paper (SeRO's scripts: 1 update of batch 256 per env step, 1M env steps,
     SeRO's model, no normaliser; the demo size shortens it) or fast (many envs, few updates per
     env step, the brax model)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """Where the run goes, how it is saved and resumed, and the machine it runs on."""
+
     run_dir: Optional[str] = None
     """Where the run is written; default runs/<env>-<phase>-<time>."""
     overwrite: bool = False
@@ -97,6 +102,25 @@ class Args:
     maintenance warning), which the command drops otherwise."""
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Args:
+    """Train SAC on a task (--phase train: pi_pre) or retrain pi_pre from upside-down starts
+    (--phase recover, the default) with --retrain.method. Most runs set only --env, --phase,
+    --retrain.method, --size, --total-env-steps, --num-seeds, --run-dir and --time-limit."""
+
+    config: Annotated[Config, tyro.conf.arg(name="")]
+    preset: Annotated[Preset, tyro.conf.arg(name="")] = Preset()
+    run: Annotated[RunOptions, tyro.conf.arg(name="")] = RunOptions()
+
+    def __getattr__(self, name):  # args.size, args.run_dir, ...: the groups' fields
+        if not name.startswith("__"):
+            for group in ("preset", "run"):
+                part = object.__getattribute__(self, group)
+                if name in {f.name for f in dataclasses.fields(part)}:
+                    return getattr(part, name)
+        raise AttributeError(name)
+
+
 class UsageError(ValueError):
     """Bad command-line input; main prints it on one line and exits with status 2."""
 
@@ -134,7 +158,44 @@ def _git_revision(path: pathlib.Path | None = None) -> str:
 
 
 def _fmt_steps(n: float) -> str:
-    return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k"
+    return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k" if n >= 1e3 else f"{n:.0f}"
+
+
+def _fmt_rate(r: float) -> str:
+    return f"{r / 1e3:.1f}k" if r >= 1e3 else f"{r:.0f}"
+
+
+_COMPILE_TIMES = "srlar_jax-compile-seconds.json"
+
+
+def _compile_key(cfg) -> str:
+    return (f"{jax.default_backend()}/{cfg.env}/{cfg.model}/{cfg.phase}/"
+            f"{cfg.retrain.method if cfg.phase == 'recover' else 'sac'}")
+
+
+def _compile_notice(cache: str, cfg) -> str:
+    """What the compile will cost: the last compile of a run like this one on this machine."""
+    try:
+        last = json.loads((pathlib.Path(cache).expanduser() / _COMPILE_TIMES).read_text())
+        n = float(last[_compile_key(cfg)])
+        guess = f"about {n:.0f} s, as last time"
+    except (OSError, ValueError, KeyError, TypeError):
+        guess = "a minute or two" if jax.default_backend() == "cpu" else "about a minute"
+    return (f"the first run of a config on this machine takes {guess}; a rerun of the same "
+            "config loads it from the compile cache")
+
+
+def _record_compile_time(cache: str, cfg, seconds: float) -> None:
+    """Keeps `seconds` as the next notice's estimate when the program was compiled, not loaded."""
+    if cache.lower() == "none" or seconds < 5:
+        return
+    path = pathlib.Path(cache).expanduser() / _COMPILE_TIMES
+    try:
+        times = json.loads(path.read_text()) if path.exists() else {}
+        times[_compile_key(cfg)] = round(seconds, 1)
+        checkpoint.write_json(path, times)
+    except (OSError, ValueError, TypeError):
+        pass
 
 
 def _fmt_time(s: float) -> str:
@@ -340,6 +401,14 @@ def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     return tree, meta
 
 
+def _prog() -> str:
+    """The command as the user typed it, for usage lines."""
+    name = pathlib.Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+    if name in ("train.py", "__main__.py", "cli.py", "-c", ""):
+        return "python -m srlar_jax.train"
+    return name
+
+
 def parse(argv=None, pre=None) -> tuple[Args, str]:
     """(Args, the size note); `pre` is `_pre_parse(argv)` if the caller already has it."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -355,8 +424,8 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     try:
         default = Args(config=config_lib.preset(pre.env, size, phase=pre.phase,
                                                 protocol=pre.protocol, method=pre.method),
-                       size=pre.size, protocol=pre.protocol)
-        args = tyro.cli(Args, default=default, args=argv)
+                       preset=Preset(size=pre.size, protocol=pre.protocol))
+        args = tyro.cli(Args, default=default, args=argv, prog=_prog())
     except ConfigError as e:
         raise UsageError(str(e)) from None
     reason = (f"auto: JAX backend is {jax.default_backend()}" if pre.size == "auto"
@@ -415,6 +484,7 @@ class _ChunkStep:
         self._prefill = train_lib.prefill_flag(trainer, True)
         self._train = train_lib.prefill_flag(trainer, False)
         self._evaluate, self.evaluate_compile_seconds = None, None
+        self.waited = 0.0  # seconds the last call spent waiting for the evaluation's compile
 
     def prefill(self, rs):
         """The run's prefill, waited for: the state it leaves."""
@@ -425,7 +495,9 @@ class _ChunkStep:
             return self.chunk(rs, self._train)
         rs, m, k_eval = self.chunk(rs, self._train)
         if self._evaluate is None:
+            t = time.time()
             self._evaluate, self.evaluate_compile_seconds = self._compiling.result(1)
+            self.waited = time.time() - t
         m.update(self._evaluate(rs.sac, k_eval))
         return rs, m
 
@@ -590,7 +662,9 @@ def _main(argv=None) -> int:
         rs = jax.block_until_ready(start_compiled(keys))
         start_chunk = 0
     t_init = time.time() - t0
+    print("  compiling: " + _compile_notice(args.compile_cache, cfg), flush=True)
     chunk, t_compile = compiling.result()
+    _record_compile_time(args.compile_cache, cfg, t_compile)
     step = _ChunkStep(chunk, compiling, args.split_evaluation, trainer)
     parallel.barrier("chunk compiled")
     prefill_note = ""
@@ -655,6 +729,7 @@ def _main(argv=None) -> int:
                       f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
                 break
             tc = time.time()
+            step.waited = 0.0
             rs, m = step(rs)
             m = dict(parallel.to_host(m))
             if pretrained_return:
@@ -662,7 +737,7 @@ def _main(argv=None) -> int:
                 # normal-env return.
                 m["eval/return_ratio_to_pretrained"] = np.asarray(m["eval/return"]) / pretrained_return
             dt = time.time() - tc
-            chunk_times.append(dt)
+            chunk_times.append(dt - step.waited)  # the rate to expect of later chunks
             wall = time.time() - t0
             steps = int(np.asarray(m["env_steps"])[0])
             rows = [{"chunk": c + 1, "seed": s, "wall_time": round(wall, 3),
@@ -677,7 +752,7 @@ def _main(argv=None) -> int:
             f.flush()
             if main_process:
                 os.fsync(f.fileno())
-            sps = cfg.env_steps_per_chunk * cfg.num_seeds / dt
+            sps = cfg.env_steps_per_chunk * cfg.num_seeds / chunk_times[-1]
             if tb is not None:
                 for k, v in m.items():
                     if k != "env_steps":
@@ -700,11 +775,11 @@ def _main(argv=None) -> int:
                 save_policy_snapshot(c + 1)
             if (c + 1) % args.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
                 save_checkpoint(c + 1)
-            eta = np.mean(chunk_times[1:] or chunk_times) * (cfg.num_chunks - c - 1)
+            eta = np.median(chunk_times[-3:]) * (cfg.num_chunks - c - 1)
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}
             line = (f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | "
-                    f"{sps / 1e3:.1f}k steps/s | eval return {ev.mean():.1f}"
+                    f"{_fmt_rate(sps)} env steps/s | eval return {ev.mean():.1f}"
                     + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
                     + f" | train return {np.mean(m['train/return']):.1f}")
             if cfg.phase == "recover":
@@ -760,4 +835,22 @@ def _main(argv=None) -> int:
     print(f"done in {_fmt_time(summary['total_seconds'])}: eval return "
           f"{np.mean(last['eval/return']):.1f}, forward velocity "
           f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)
+    for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return)):
+        print("  " + line, flush=True)
     return 0
+
+
+def _closing_lines(cfg, run_dir, size_note: str, ratio: bool) -> list[str]:
+    """Three lines: what the figures mean, what the run was, the next commands."""
+    meaning = ("eval return: the task reward of deterministic episodes"
+               + (", 0 while out of distribution (the paper's score); returned: the share of "
+                  "them that got back to the training distribution" if cfg.phase == "recover"
+                  else ""))
+    if ratio:
+        meaning += "; ratio: eval return / pi_pre's normal-env return"
+    what = (f"{_fmt_steps(cfg.total_env_steps)} env steps per seed"
+            + (" (a CPU demonstration: far too short to recover; a GPU runs the full protocol)"
+               if size_note.startswith("demo") and cfg.phase == "recover" else ""))
+    nxt = (f"next: python -m srlar_jax.plot {run_dir} | python -m srlar_jax.evaluate --run "
+           f"{run_dir} --episodes 16 [--video {run_dir}/episode.mp4]")
+    return [meaning, what, nxt]
