@@ -48,6 +48,12 @@ ROLLOUT_STEPS = 200
 
 
 @functools.lru_cache(maxsize=None)
+def _jit(env, method):
+    """jax.jit of env.<method>, one per env: jax.jit(env.step) anew would compile again."""
+    return jax.jit(getattr(env, method))
+
+
+@functools.lru_cache(maxsize=None)
 def _rollout_program(name, model):
     """The recovery env and a jitted rollout of it from a reset under a given action sequence
     (ROLLOUT_STEPS actions): one compile per env, which the zero-action and the random-action
@@ -162,7 +168,7 @@ def test_normal_resets_in_distribution_and_recovery_resets_ood(name, model):
 @pytest.mark.parametrize("model", envs.MODELS)
 def test_ant_ood_predicate_on_orientations(model):
     env = envs.make("ant", "train", model=model)
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    state = _jit(env, "reset")(jax.random.PRNGKey(0))
     ps = state.pipeline_state
 
     def with_quat(angle, axis):
@@ -185,7 +191,7 @@ def test_ant_ood_predicate_on_orientations(model):
 
 def test_halfcheetah_ood_wraps_the_pitch():
     env = envs.make("halfcheetah", "train")
-    ps = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state
+    ps = _jit(env, "reset")(jax.random.PRNGKey(0)).pipeline_state
     for pitch, ood in [(0.0, False), (1.5, False), (1.6, True), (-1.6, True),
                        (2 * np.pi + 0.3, False), (2 * np.pi - 0.3, False), (np.pi, True)]:
         assert bool(env.is_ood(ps.replace(q=ps.q.at[2].set(pitch)))) == ood, pitch
@@ -204,7 +210,7 @@ def test_halfcheetah_observes_the_wrapped_pitch():
     # A cheetah turned over backwards has rooty near -2 pi + small; it is observed as the
     # same pose near 0 (SeRO's observation), and other entries are untouched.
     env = envs.make("halfcheetah", "recover")
-    ps = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state
+    ps = _jit(env, "reset")(jax.random.PRNGKey(0)).pipeline_state
     for pitch in (0.3, -1.2, 2.9):
         for turns in (-1, 0, 1):
             obs = np.asarray(env.observe(ps.replace(q=ps.q.at[2].set(pitch + 2 * np.pi * turns))))
@@ -345,12 +351,12 @@ def test_sero_rewards_observations_and_ood_are_seros_formulas(name):
 
 
 def _step(env, state):
-    return jax.jit(env.step)(state, jnp.zeros(env.action_size))
+    return _jit(env, "step")(state, jnp.zeros(env.action_size))
 
 
 def test_termination_rules_on_constructed_states():
     train_env, rec_env = envs.make("ant", "train"), envs.make("ant", "recover")
-    flipped = jax.jit(rec_env.reset)(jax.random.PRNGKey(0))
+    flipped = _jit(rec_env, "reset")(jax.random.PRNGKey(0))
     # Recovery, never returned: OOD does not end the episode; reward 0.
     s = _step(rec_env, flipped)
     assert float(s.info["termination"]) == 0 and float(s.done) == 0 and float(s.reward) == 0
@@ -372,8 +378,8 @@ def test_termination_rules_on_constructed_states():
 def test_transition_flags_the_ood_of_both_of_its_states():
     # obs_ood is the state's own flag (the KL of Eq. 3 uses it), ood the next state's (the
     # reward zeroing and the aux rewards use it): a turn-over step is (1, 0), a fall (0, 1).
-    flipped = jax.jit(envs.make("ant", "recover").reset)(jax.random.PRNGKey(0))
-    upright = jax.jit(envs.make("ant", "train").reset)(jax.random.PRNGKey(0))
+    flipped = _jit(envs.make("ant", "recover"), "reset")(jax.random.PRNGKey(0))
+    upright = _jit(envs.make("ant", "train"), "reset")(jax.random.PRNGKey(0))
     a = jnp.zeros(8)
     for s, s_next, want in ((flipped, upright, (1, 0)), (upright, flipped, (0, 1)),
                             (upright, upright, (0, 0))):
@@ -387,7 +393,7 @@ def test_time_limit_truncates_without_terminating():
     # Three steps before the default limit (1000), so that the step is the program the
     # termination test compiled (a shorter episode_length would be another compile).
     env = envs.make("ant", "train")
-    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    s = _jit(env, "reset")(jax.random.PRNGKey(0))
     s = s.replace(info={**s.info, "steps": s.info["steps"] + (env.episode_length - 3)})
     flags = []
     for _ in range(3):
@@ -429,7 +435,7 @@ def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypa
     brax_step, traced = PipelineEnv.pipeline_step, []
     monkeypatch.setattr(PipelineEnv, "pipeline_step",
                         lambda self, ps, a: traced.append(a.shape) or brax_step(self, ps, a))
-    env = envs.make("hopper", "recover", 10)
+    env = envs.make("hopper", "recover", 10, model="brax")  # any model; brax's compiles fastest
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
     action = jax.random.uniform(jax.random.PRNGKey(1), (3, env.action_size), minval=-1, maxval=1)
 

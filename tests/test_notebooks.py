@@ -14,7 +14,12 @@ def test_there_are_four_notebooks():
     assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+# 01 and 04 train end to end (3-4 minutes each on 2 cores): -m slow.
+SLOW = {"01_quickstart", "04_your_own_task"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW
+                                  else p for p in NOTEBOOKS], ids=lambda p: p.stem)
 def test_notebook_runs_at_tiny_size(path, monkeypatch):
     monkeypatch.setenv("SRLAR_NOTEBOOK_SIZE", "tiny")
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))

@@ -114,6 +114,7 @@ def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
     assert out["unequal_replicas"] == 0
 
 
+@pytest.mark.slow  # 3-4 minutes on 2 cores
 def test_cli_runs_on_4_devices_and_resumes_on_2(tmp_path):
     run = tmp_path / "run"
     r = _cli(*TINY, "--devices", "8", "--num-eval-envs", "8", "--run-dir", str(run))
@@ -155,6 +156,7 @@ _LAGGING_CLI = (
     "raise SystemExit(cli.main(sys.argv[1:]))\n")
 
 
+@pytest.mark.slow  # 3 minutes on 2 cores
 def test_cli_runs_as_two_processes_of_two_devices(tmp_path):
     """Multi-host on one machine: 2 processes x 2 host devices (gloo collectives), one
     coordinator, one process well behind the other; process 0 writes the run directory."""

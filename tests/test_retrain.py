@@ -396,8 +396,9 @@ def test_retraining_keeps_pi_pres_normaliser(runs):
         jax.tree.map(np.testing.assert_array_equal, rs.sac.normalizer, pre["normalizer"])
 
 
-@pytest.mark.parametrize("reset", [False, True])
+@pytest.mark.parametrize("reset", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_reset_temperature_starts_at_init_alpha(reset):
+    # reset True in the default run: test_paper_start_loads_pi_pres_actor_only.
     cfg = _tiny("srlar")
     cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain, reset_temperature=reset))
     pre = {**_pi_pre(cfg), "log_alpha": np.log(np.float32(0.05))}

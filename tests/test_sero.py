@@ -146,7 +146,7 @@ def test_training_phase_records_the_variance_map_and_retraining_needs_it():
                                   np.full(16, sero.VARIANCE_MAX_INIT, np.float32))
     rs, _ = chunk(rs, train.prefill_flag(trainer, False))
     assert np.any(np.asarray(rs.sero.variance_max) != sero.VARIANCE_MAX_INIT)
-    rs, m = jax.device_get(jax.jit(train.make_train(cfg))(jax.random.PRNGKey(0)))
+    rs = jax.device_get(jax.tree.map(lambda x: x[0], rs))  # the one seed
     vm = np.asarray(rs.sero.variance_max)
     assert vm.shape == (16,) and np.all(np.isfinite(vm))
     assert np.all(vm >= 0) and np.any(vm > 0)  # every unit seen at least once; live ones vary
@@ -164,7 +164,7 @@ def test_a_variance_map_recorded_with_the_prefill_is_flagged_as_stale():
         warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
         checkpoint.sero_variance_max({**meta, "sero_variance_from": checkpoint.SERO_VARIANCE_FROM},
                                      "new", cfg)
-    # The shipped SeRO Ant was trained again under the rule (session 11): it loads silently.
+    # The shipped SeRO Ant was trained under the rule: it loads silently.
     shipped = json.loads((checkpoint.shipped_dir("ant", "sero") / "pretrained.json").read_text())
     with warnings.catch_warnings():
         warnings.simplefilter("error", checkpoint.StaleVarianceMapWarning)
