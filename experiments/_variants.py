@@ -37,6 +37,6 @@ def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Conf
 
 def variant_trainer(cfg: config_lib.Config) -> train.Trainer:
     """The trainer of `cfg`, with pi_pre and its anchor set loaded for the "recover" phase."""
-    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     return train.make_trainer(cfg, initial)

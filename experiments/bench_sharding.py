@@ -47,7 +47,7 @@ def main():
     sharded_cfg = dataclasses.replace(cfg, devices=a.devices)
     initial = None
     if a.phase == "recover":  # the shipped pi_pre (and its anchor set), as the CLI loads it
-        initial, _ = cli._load_initial_networks(cfg.retrain.pretrained, cfg)
+        initial, _ = cli.load_initial_networks(cfg.retrain.pretrained, cfg)
     keys = train.seed_keys(cfg)
 
     paths = {}

@@ -410,7 +410,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
 
     cfg = our_config(args, num_seeds, method, encoder_update_every)
     t0 = time.perf_counter()
-    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     start, chunk = train_lib.compiled_seed_functions(trainer)
@@ -422,7 +422,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     # compile and run (networks, an empty buffer), then its first call is the prefill; with
     # --split-evaluation the evaluation's program compiles after it, beside the first chunk.
     abstract = jax.eval_shape(start, keys)
-    compiling = cli._BackgroundCompile(
+    compiling = cli.BackgroundCompile(
         (chunk, (abstract, train_lib.abstract_flag())),
         *([(evaluate, (abstract.sac, keys))] if split else []),
         compiler_options=xla_options or None)
@@ -430,7 +430,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     rs = jax.block_until_ready(start(keys))
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
-    step, chunks = cli._ChunkStep(chunk, compiling, split, trainer), []
+    step, chunks = cli.ChunkStep(chunk, compiling, split, trainer), []
     t_ready = time.perf_counter()
     rs = step.prefill(rs)
     t3 = time.perf_counter()

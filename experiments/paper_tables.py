@@ -108,7 +108,7 @@ def _summary_value(run: res.Run, key: str) -> object | None:
     return None if run.summary is None else run.summary.get(key)
 
 
-def _git_revision(run: res.Run) -> str:
+def git_revision(run: res.Run) -> str:
     revs = [run.meta.get("git_revision"), _summary_value(run, "git_revision")]
     revs = [r for r in revs if r]
     if not revs:
@@ -138,7 +138,7 @@ def runs_table(groups: dict[tuple[str, str], Group]) -> list[str]:
                 f"{sps:.0f}" if sps is not None else "n/a",
                 "no summary.json (still running or killed)" if run.summary is None
                 else str(stopped if stopped is not None else "n/a"),
-                _git_revision(run)]))
+                git_revision(run)]))
     return lines
 
 

@@ -142,7 +142,7 @@ def main():
     if args.as_iterations and any(n % g for n in args.updates):
         p.error(f"--as-iterations: every --updates value must be a multiple of "
                 f"grad_updates_per_iteration ({g})")
-    nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
+    nets, _ = cli.load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     env_probe = trainer.env  # the recovery env
     retrainer = trainer.retrainer

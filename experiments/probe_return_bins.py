@@ -53,7 +53,7 @@ def main():
         retrain=dataclasses.replace(base.retrain, label_critic=args.label_critic,
                                     return_range=args.return_range,
                                     label_ood_value=args.label_ood_value))
-    nets, _ = cli._load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
+    nets, _ = cli.load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     rs = jax.device_get(jax.jit(trainer.init)(jax.random.PRNGKey(args.seed)))
 

@@ -292,7 +292,7 @@ def main():
         return
     # The CLI's revision helper, over the whole checkout (this script and the library):
     # "-dirty" when tracked code differs from HEAD, so the hash alone would not name it.
-    rev = cli._git_revision(pathlib.Path(__file__).resolve().parents[1])
+    rev = cli.git_revision(pathlib.Path(__file__).resolve().parents[1])
     result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
               "host": platform.node(),
               "runs": [r for s in args.shaping for m in args.methods for r in run(s, m, args)]}

@@ -255,7 +255,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     spi = cfg.steps_per_iteration
     cfg = dataclasses.replace(cfg, total_env_steps=(cfg.prefill_iterations + args.iterations) * spi)
     assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
-    initial = (cli._load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     start, _ = train_lib.compiled_seed_functions(trainer)

@@ -17,6 +17,8 @@ import warnings
 from typing import NoReturn
 
 COMMANDS = ("srlar_jax.train", "srlar_jax.evaluate", "srlar_jax.plot")
+# The same commands as pyproject.toml's [project.scripts].
+SCRIPTS = ("srlar-train", "srlar-evaluate", "srlar-plot")
 
 # mujoco.mjx.warp prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..."
 # to stdout when it is imported (by mujoco.mjx) without NVIDIA's warp, which MJX's JAX
@@ -34,6 +36,8 @@ def command_argv() -> list[str] | None:
     for i, a in enumerate(argv[:-1]):
         if a == "-m":
             return argv[i + 2:] if argv[i + 1] in COMMANDS else None
+    if sys.argv and os.path.basename(sys.argv[0]) in SCRIPTS:  # an entry point of pyproject.toml
+        return list(sys.argv[1:])
     return None
 
 

@@ -139,7 +139,7 @@ def _pre_parse(argv):
     return known
 
 
-def _git_revision(path: pathlib.Path | None = None) -> str:
+def git_revision(path: pathlib.Path | None = None) -> str:
     """HEAD's short hash for the code in `path` (this package by default), with "-dirty" when
     a tracked file there differs from HEAD: then the hash alone does not name the code that
     ran (an uncommitted change, or a copy of a newer working tree over an older .git, as on
@@ -374,7 +374,7 @@ def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> in
     return int(anchors.obs.shape[0])
 
 
-def _load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
+def load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     path = _pretrained_path(source, cfg, announce=True)
     env = cfg.make_env()
     obs_size = env.observation_size
@@ -433,7 +433,7 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     return args, f"{size} ({reason})"
 
 
-class _BackgroundCompile:
+class BackgroundCompile:
     """`fn.lower(*abstract_args).compile()` for each (fn, abstract_args) of `programs`, one
     after another in a daemon thread (XLA compiles without the GIL); `result(i)` waits for
     the i-th and returns (compiled, seconds), or raises what its compile raised. One thread,
@@ -468,7 +468,7 @@ class _BackgroundCompile:
         return self._out[i]
 
 
-class _ChunkStep:
+class ChunkStep:
     """One chunk of a run as the training loop calls it, `step(rs) -> (rs, metrics)`, with the
     chunk's compiled program (its prefill argument False); `step.prefill(rs)` is the run's
     prefill, that program's call with the flag True, on `start`'s state. With `split`
@@ -477,7 +477,7 @@ class _ChunkStep:
     chunk and waited for only when the first evaluation is due; `evaluate_compile_seconds`
     then says how long its compile took."""
 
-    def __init__(self, chunk, compiling: _BackgroundCompile, split: bool, trainer):
+    def __init__(self, chunk, compiling: BackgroundCompile, split: bool, trainer):
         from srlar_jax import train as train_lib  # as in _main: --help stays fast
 
         self.chunk, self._compiling, self.split = chunk, compiling, split
@@ -519,7 +519,7 @@ def enable_compile_cache(path: str) -> None:
 
 
 def _compiling() -> bool:
-    """Whether a `_BackgroundCompile` thread is still at work."""
+    """Whether a `BackgroundCompile` thread is still at work."""
     return any(t.name == "compile" and t.is_alive() for t in threading.enumerate())
 
 
@@ -601,11 +601,11 @@ def _main(argv=None) -> int:
             f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])} over "
             f"{cfg.devices} device(s)), more than the {gib(limit)} of {where}: lower "
             "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
-    initial, pre_meta = (None, {}) if source is None else _load_initial_networks(source, cfg)
+    initial, pre_meta = (None, {}) if source is None else load_initial_networks(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
-    revision = _git_revision()  # once, at start-up: the code this process loaded
+    revision = git_revision()  # once, at start-up: the code this process loaded
     if args.resume is None:
         if main_process:
             _prepare_run_dir(run_dir, args.overwrite)
@@ -638,7 +638,7 @@ def _main(argv=None) -> int:
     # one program, and nothing else competes with that compile for long. With
     # --split-evaluation the evaluation's program compiles after it, beside the prefill and
     # the first chunk's training, and is waited for only when the first evaluation is due.
-    compiling = _BackgroundCompile((chunk, (abstract, train_lib.abstract_flag())),
+    compiling = BackgroundCompile((chunk, (abstract, train_lib.abstract_flag())),
                                    *([(evaluate, (abstract.sac, keys))] if args.split_evaluation else []))
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
@@ -665,7 +665,7 @@ def _main(argv=None) -> int:
     print("  compiling: " + _compile_notice(args.compile_cache, cfg), flush=True)
     chunk, t_compile = compiling.result()
     _record_compile_time(args.compile_cache, cfg, t_compile)
-    step = _ChunkStep(chunk, compiling, args.split_evaluation, trainer)
+    step = ChunkStep(chunk, compiling, args.split_evaluation, trainer)
     parallel.barrier("chunk compiled")
     prefill_note = ""
     if not done:

@@ -100,7 +100,7 @@ def test_check_video_dependencies_names_the_install_command(monkeypatch, module)
         evaluate.check_video_dependencies()
 
 
-# The command ended while cli._BackgroundCompile's thread waited in jaxlib for an XLA compile:
+# The command ended while cli.BackgroundCompile's thread waited in jaxlib for an XLA compile:
 # CPython ends such a daemon thread when it takes the GIL during the interpreter's shutdown,
 # through a C++ frame that cannot unwind ("FATAL: exception not rethrown", status 134).
 _ENDS_WHILE_COMPILING = """
@@ -128,7 +128,7 @@ class Program:
         return Lowered()
 
 def ends(argv):
-    cli._BackgroundCompile((Program(), (jax.ShapeDtypeStruct((64, 64), jnp.float32),)))
+    cli.BackgroundCompile((Program(), (jax.ShapeDtypeStruct((64, 64), jnp.float32),)))
     in_compile.wait()
     time.sleep(1.0)  # inside the compile
     if sys.argv[1] == "refused":
@@ -205,3 +205,21 @@ def test_library_import_keeps_the_dependencies_output():
     assert r.returncode == 0, r.stderr
     if WARP_MISSING:
         assert "Failed to import warp" in r.stdout
+
+
+def test_entry_points_run_the_commands_quietly(tmp_path):
+    from importlib.metadata import entry_points
+
+    scripts = {e.name: e.value for e in entry_points(group="console_scripts")
+               if e.name in srlar_jax.SCRIPTS}
+    assert scripts == {"srlar-train": "srlar_jax.cli:main",
+                       "srlar-evaluate": "srlar_jax.evaluate:main",
+                       "srlar-plot": "srlar_jax.plot:main"}
+    bin_dir = pathlib.Path(sys.executable).parent
+    r = subprocess.run([str(bin_dir / "srlar-train"), "--help"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=300)
+    assert r.returncode == 0 and r.stdout.startswith("usage: srlar-train "), r.stdout[:200]
+    assert "Failed to import" not in r.stderr and not r.stdout.startswith("Failed")
+    r = subprocess.run([str(bin_dir / "srlar-plot"), str(tmp_path / "none")], capture_output=True,
+                       text=True, cwd=ROOT, timeout=300)
+    _one_error_line(r, 2, "does not exist")

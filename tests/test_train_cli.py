@@ -53,7 +53,7 @@ def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
     # older .git: the bare hash named code that did not run).
     from srlar_jax import cli
 
-    assert cli._git_revision(tmp_path) == "unknown"  # not a checkout
+    assert cli.git_revision(tmp_path) == "unknown"  # not a checkout
     git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
     pkg = tmp_path / "pkg"
     pkg.mkdir()
@@ -63,11 +63,11 @@ def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
     subprocess.run(git + ["commit", "-q", "-m", "c"], cwd=tmp_path, check=True)
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tmp_path, text=True,
                           capture_output=True, check=True).stdout.strip()
-    assert cli._git_revision(pkg) == head
+    assert cli.git_revision(pkg) == head
     (tmp_path / "notes.md").write_text("outside the package: untracked\n")
-    assert cli._git_revision(pkg) == head
+    assert cli.git_revision(pkg) == head
     (pkg / "a.py").write_text("x = 2\n")
-    assert cli._git_revision(pkg) == head + "-dirty"
+    assert cli.git_revision(pkg) == head + "-dirty"
 
 
 # The CLI tests' training run: hopper at the demo size, 4 envs, 48 iterations a chunk. The
