@@ -174,11 +174,11 @@ def _compile_key(cfg) -> str:
 
 
 def _compile_notice(cache: str, cfg) -> str:
-    """What the compile will cost: the last compile of a run like this one on this machine."""
+    """What the compile will cost: the longest compile of a run like this one on this machine."""
     try:
         last = json.loads((pathlib.Path(cache).expanduser() / _COMPILE_TIMES).read_text())
         n = float(last[_compile_key(cfg)])
-        guess = f"about {n:.0f} s, as last time"
+        guess = f"up to about {n:.0f} s (the longest compile of a run like it here)"
     except (OSError, ValueError, KeyError, TypeError):
         guess = "a minute or two" if jax.default_backend() == "cpu" else "about a minute"
     return (f"the first run of a config on this machine takes {guess}; a rerun of the same "
@@ -186,13 +186,15 @@ def _compile_notice(cache: str, cfg) -> str:
 
 
 def _record_compile_time(cache: str, cfg, seconds: float) -> None:
-    """Keeps `seconds` as the next notice's estimate when the program was compiled, not loaded."""
+    """Keeps the longest compile time of a run like `cfg` for the next notice (a load from the
+    cache is shorter and does not replace it)."""
     if cache.lower() == "none" or seconds < 5:
         return
     path = pathlib.Path(cache).expanduser() / _COMPILE_TIMES
     try:
         times = json.loads(path.read_text()) if path.exists() else {}
-        times[_compile_key(cfg)] = round(seconds, 1)
+        key = _compile_key(cfg)
+        times[key] = max(round(seconds, 1), float(times.get(key, 0.0)))
         checkpoint.write_json(path, times)
     except (OSError, ValueError, TypeError):
         pass
@@ -664,7 +666,8 @@ def _main(argv=None) -> int:
     t_init = time.time() - t0
     print("  compiling: " + _compile_notice(args.compile_cache, cfg), flush=True)
     chunk, t_compile = compiling.result()
-    _record_compile_time(args.compile_cache, cfg, t_compile)
+    if main_process:
+        _record_compile_time(args.compile_cache, cfg, t_compile)
     step = ChunkStep(chunk, compiling, args.split_evaluation, trainer)
     parallel.barrier("chunk compiled")
     prefill_note = ""

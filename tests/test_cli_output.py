@@ -223,3 +223,18 @@ def test_entry_points_run_the_commands_quietly(tmp_path):
     r = subprocess.run([str(bin_dir / "srlar-plot"), str(tmp_path / "none")], capture_output=True,
                        text=True, cwd=ROOT, timeout=300)
     _one_error_line(r, 2, "does not exist")
+
+
+def test_the_compile_notice_quotes_the_longest_compile_of_a_run_like_it(tmp_path):
+    from srlar_jax import cli, config as config_lib
+
+    cfg = config_lib.preset("hopper", "demo", "train", protocol="fast")
+    assert "a minute or two" in cli._compile_notice(str(tmp_path), cfg)  # nothing recorded yet
+    cli._record_compile_time(str(tmp_path), cfg, 31.4)
+    cli._record_compile_time(str(tmp_path), cfg, 7.6)  # a load from the cache: shorter
+    cli._record_compile_time(str(tmp_path), cfg, 2.0)
+    assert "up to about 31 s" in cli._compile_notice(str(tmp_path), cfg)
+    other = config_lib.preset("ant", "demo", "recover", protocol="fast")
+    assert "a minute or two" in cli._compile_notice(str(tmp_path), other)
+    cli._record_compile_time("none", cfg, 99.0)  # the cache turned off: nothing written
+    assert "up to about 31 s" in cli._compile_notice(str(tmp_path), cfg)
