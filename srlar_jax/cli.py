@@ -396,7 +396,7 @@ def load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
                   f"({cfg.retrain.anchor_envs} envs x {cfg.retrain.anchor_steps} steps)", flush=True)
         else:
             tree["anchor_set"] = anchors
-            print(f"  anchor set: {anchors.obs.shape[0]} pairs saved beside pi_pre", flush=True)
+            print(f"  anchor set: {anchors.obs.shape[0]} pairs, loaded from beside pi_pre", flush=True)
     what = "pi_pre" if cfg.phase == "recover" else "warm start"
     print(f"  {what} from {path} (normal-env eval return {meta.get('eval/return', float('nan')):.1f} "
           f"after {meta.get('env_steps', 0)} env steps)", flush=True)

@@ -156,7 +156,7 @@ def test_cli_default_is_retraining_from_the_shipped_policy(tmp_path):
              "--episode-length", "30", "--run-dir", str(run))
     assert r.returncode == 0, r.stdout + r.stderr
     assert "phase recover / method srlar" in r.stdout and "pi_pre from" in r.stdout
-    assert "anchor set: 16384 pairs saved beside pi_pre" in r.stdout
+    assert "anchor set: 16384 pairs, loaded from beside pi_pre" in r.stdout
     assert "returned" in r.stdout and "ratio" in r.stdout
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     for k in ("eval/return", "eval/returned_fraction", "eval/steps_to_return",
