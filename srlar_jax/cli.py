@@ -161,10 +161,6 @@ def _fmt_steps(n: float) -> str:
     return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k" if n >= 1e3 else f"{n:.0f}"
 
 
-def _fmt_rate(r: float) -> str:
-    return f"{r / 1e3:.1f}k" if r >= 1e3 else f"{r:.0f}"
-
-
 _COMPILE_TIMES = "srlar_jax-compile-seconds.json"
 
 
@@ -493,6 +489,7 @@ class ChunkStep:
         return jax.block_until_ready(self.chunk(rs, self._prefill)[0])
 
     def __call__(self, rs):
+        self.waited = 0.0
         if not self.split:
             return self.chunk(rs, self._train)
         rs, m, k_eval = self.chunk(rs, self._train)
@@ -732,7 +729,6 @@ def _main(argv=None) -> int:
                       f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
                 break
             tc = time.time()
-            step.waited = 0.0
             rs, m = step(rs)
             m = dict(parallel.to_host(m))
             if pretrained_return:
@@ -782,7 +778,7 @@ def _main(argv=None) -> int:
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}
             line = (f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | "
-                    f"{_fmt_rate(sps)} env steps/s | eval return {ev.mean():.1f}"
+                    f"{_fmt_steps(sps)} env steps/s | eval return {ev.mean():.1f}"
                     + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
                     + f" | train return {np.mean(m['train/return']):.1f}")
             if cfg.phase == "recover":

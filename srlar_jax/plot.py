@@ -54,6 +54,9 @@ class Panel(NamedTuple):
     fraction: bool = False  # drawn on a fixed [0, 1] axis
 
 
+UNIT_AXIS = (-0.02, 1.02)  # [0, 1] with a margin for the markers
+
+
 # What each series is, as the legends and the README name it.
 LABELS = {
     "eval/return": "task reward, 0 in OOD states (the paper's score)",
@@ -264,10 +267,10 @@ def figure(run_dir):
         if panel.log_y and len(y) and y.min() > 0 and y.max() > 20 * y.min():
             ax.set_yscale("log")
         if panel.fraction:
-            ax.set_ylim(-0.02, 1.02)
+            ax.set_ylim(*UNIT_AXIS)
         elif len(y) and np.ptp(y) == 0:  # a constant series: 0 at the bottom, else centred
             c, half = y[0], max(abs(y[0]), 1.0) * 0.05
-            ax.set_ylim(*((-0.02, 1.02) if c == 0 else (c - half, c + half)))
+            ax.set_ylim(*(UNIT_AXIS if c == 0 else (c - half, c + half)))
         ax.xaxis.set_major_formatter(FuncFormatter(_fmt_steps))
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
