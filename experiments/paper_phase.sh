@@ -21,8 +21,9 @@ done
 wait
 for method in $methods; do
   dir=runs/paper-$env-$phase-$method
-  files=(config.json metrics.csv summary.json)
-  [ "$phase" = train ] && files+=(pretrained)
-  tar czf "$out/$phase-$method.tgz" -C "$dir" "${files[@]}" 2>/dev/null
+  # pretrained/: the best seed's networks (pi_pre, or the retrained policy); policy/: every
+  # seed's SAC state, in a file of its own (a few MB) so that the metrics come back regardless.
+  tar czf "$out/$phase-$method.tgz" -C "$dir" config.json metrics.csv summary.json pretrained 2>/dev/null
+  tar czf "$out/$phase-$method-policy.tgz" -C "$dir" policy 2>/dev/null
   tail -3 "$out/$phase-$method.log"
 done

@@ -244,3 +244,38 @@ def test_paper_runs_jobs_train_pi_pre_only_when_asked():
     # Without sero there is no SeRO training phase to wait for.
     assert [j["name"] for j in paper_runs.jobs(["ant"], ["sac"], "train")] == [
         "train-ant", "retrain-ant-sac"]
+
+
+def test_paper_phase_packs_each_runs_results_and_resumes_a_started_run(tmp_path):
+    # A stand-in `python3` that writes what a run leaves behind: the script's own packing and
+    # its resume rule are what is tested, not training.
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "python3").write_text(
+        "#!/bin/sh\n"
+        'case "$1" in -c) exec ' + sys.executable + ' "$@";; esac\n'
+        'echo "$@"; while [ $# -gt 0 ]; do case "$1" in --run-dir|--resume) d=$2;; esac; shift; done\n'
+        'mkdir -p "$d/pretrained" "$d/policy"\n'
+        'for f in config.json metrics.csv summary.json pretrained/pretrained.json policy/a; do echo x > "$d/$f"; done\n')
+    (fake / "python3").chmod(0o755)
+    work, out = tmp_path / "work", tmp_path / "out"
+    work.mkdir()
+    env = {"PATH": f"{fake}:/usr/bin:/bin", "OUT": str(out), "METHODS": "sero sac"}
+
+    def phase():
+        return subprocess.run(["bash", str(ROOT / "experiments" / "paper_phase.sh"), "recover",
+                               "ant", "30"], capture_output=True, text=True, cwd=work, env=env,
+                              timeout=60)
+
+    assert phase().returncode == 0
+    for method in ("sero", "sac"):
+        log = (out / f"recover-{method}.log").read_text()
+        assert f"--retrain.method {method}" in log and "--run-dir" in log
+        names = subprocess.run(["tar", "tzf", str(out / f"recover-{method}.tgz")],
+                               capture_output=True, text=True).stdout.split()
+        assert {"config.json", "metrics.csv", "summary.json", "pretrained/pretrained.json"} <= set(names)
+        policy = subprocess.run(["tar", "tzf", str(out / f"recover-{method}-policy.tgz")],
+                                capture_output=True, text=True).stdout.split()
+        assert "policy/a" in policy
+    phase()
+    assert "--resume runs/paper-ant-recover-sero" in (out / "recover-sero.log").read_text()
