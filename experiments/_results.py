@@ -61,6 +61,7 @@ class Run:
     meta: dict[str, Any]
     summary: dict[str, Any] | None
     seeds: tuple[Seed, ...]
+    of_method: str | None = None  # one method's block of a run with retrain.methods
 
     @property
     def config(self) -> dict[str, Any]:
@@ -72,7 +73,17 @@ class Run:
 
     @property
     def method(self) -> str:
-        return self.config["retrain"]["method"]
+        return self.of_method or self.config["retrain"]["method"]
+
+    def by_method(self) -> list["Run"]:
+        """A run with retrain.methods (several methods in one program, a block of seeds each)
+        as one Run per method; a run of one method as itself."""
+        methods = self.config["retrain"].get("methods") or []
+        if not methods or self.of_method:
+            return [self]
+        block = self.config["num_seeds"] // len(methods)
+        return [dataclasses.replace(self, of_method=m, seeds=tuple(
+            s for s in self.seeds if s.index // block == j)) for j, m in enumerate(methods)]
 
     @property
     def phase(self) -> str:
@@ -177,7 +188,7 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def group_runs(runs: list[Run]) -> dict[tuple[str, str], Group]:
     """Groups recovery-phase runs by (env, method), in the order the runs were given."""
     groups: dict[tuple[str, str], list[Run]] = {}
-    for r in runs:
+    for r in (one for run in runs for one in run.by_method()):
         groups.setdefault((r.env, r.method), []).append(r)
     return {k: Group(k[0], k[1], tuple(v)) for k, v in groups.items()}
 

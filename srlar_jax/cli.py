@@ -196,6 +196,11 @@ def _record_compile_time(cache: str, cfg, seconds: float) -> None:
         pass
 
 
+def _per_method(cfg) -> str:
+    n = cfg.num_seeds // len(cfg.retrain.methods)
+    return f"{n} seed" + ("s" if n > 1 else "")
+
+
 def _fmt_time(s: float) -> str:
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
@@ -614,7 +619,9 @@ def _main(argv=None) -> int:
             "init_from": args.init_from, "git_revision": revision,
             "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
-          + (f" / method {cfg.retrain.method}"
+          + (f" / methods {', '.join(cfg.retrain.methods)} ({_per_method(cfg)} each, one program)"
+             if cfg.retrain.methods else
+             f" / method {cfg.retrain.method}"
              if cfg.phase == "recover" or cfg.retrain.method == "sero" else "")
           + f" / model {cfg.model} / protocol {args.protocol} / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
@@ -685,6 +692,8 @@ def _main(argv=None) -> int:
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
+    seed_methods = cfg.retrain.seed_methods(cfg.num_seeds)
+    by_method = bool(cfg.retrain.methods)
     t_train = time.time()
     stopped_early = False
     resumed_csv = args.resume is not None and csv_path.exists() and csv_path.stat().st_size > 0
@@ -739,8 +748,8 @@ def _main(argv=None) -> int:
             chunk_times.append(dt - step.waited)  # the rate to expect of later chunks
             wall = time.time() - t0
             steps = int(np.asarray(m["env_steps"])[0])
-            rows = [{"chunk": c + 1, "seed": s, "wall_time": round(wall, 3),
-                     "chunk_seconds": round(dt, 3),
+            rows = [{"chunk": c + 1, "seed": s, **({"method": seed_methods[s]} if by_method else {}),
+                     "wall_time": round(wall, 3), "chunk_seconds": round(dt, 3),
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
                     for s in range(cfg.num_seeds)]
             if writer is None:
@@ -777,15 +786,23 @@ def _main(argv=None) -> int:
             eta = np.median(chunk_times[-3:]) * (cfg.num_chunks - c - 1)
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}
-            line = (f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | "
-                    f"{_fmt_steps(sps)} env steps/s | eval return {ev.mean():.1f}"
-                    + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
-                    + f" | train return {np.mean(m['train/return']):.1f}")
-            if cfg.phase == "recover":
-                line += (f" | returned {np.mean(m['eval/returned_fraction']):.2f} after "
-                         f"{np.mean(m['eval/steps_to_return']):.0f} steps")
+            line = f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | {_fmt_steps(sps)} env steps/s | "
+            if by_method:  # each method's seed mean
+                of = lambda k, f: " / ".join(  # noqa: E731
+                    f"{meth} {format(np.mean(np.asarray(m[k])[np.asarray(seed_methods) == meth]), f)}"
+                    for meth in cfg.retrain.methods)
+                line += f"eval return {of('eval/return', '.1f')} | returned {of('eval/returned_fraction', '.2f')}"
                 if pretrained_return:
-                    line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
+                    line += f" | ratio {of('eval/return_ratio_to_pretrained', '.2f')}"
+            else:
+                line += (f"eval return {ev.mean():.1f}"
+                         + (f" +- {ev.std():.1f} over seeds" if cfg.num_seeds > 1 else "")
+                         + f" | train return {np.mean(m['train/return']):.1f}")
+                if cfg.phase == "recover":
+                    line += (f" | returned {np.mean(m['eval/returned_fraction']):.2f} after "
+                             f"{np.mean(m['eval/steps_to_return']):.0f} steps")
+                    if pretrained_return:
+                        line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
             print(line + f" | ETA {_fmt_time(eta)}", flush=True)
 
     if tb is not None:

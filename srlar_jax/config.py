@@ -72,6 +72,11 @@ class RetrainConfig:
 
     method: Method = "srlar"
     """srlar, aux_only, kl_only or sac (the baseline: OOD reward 0, no aux reward, no KL)."""
+    methods: tuple[str, ...] = ()
+    """Several of srlar, aux_only, kl_only and sac in one program, one block of num_seeds /
+    len(methods) seeds each (seed i runs methods[i // block], with the keys of seed i % block):
+    srlar's program, each seed's aux reward and KL switched on or off by its method. Empty:
+    every seed runs `method`."""
     pretrained: str = "shipped"
     """pi_pre: "shipped" (the policy shipped for --env) or a run's pretrained/ directory."""
     kl_beta: float = 0.1
@@ -157,6 +162,18 @@ class RetrainConfig:
     def uses_kl(self) -> bool:
         return self.method in ("srlar", "kl_only")
 
+    def seed_methods(self, num_seeds: int) -> tuple[str, ...]:
+        """Each seed's method: `methods` in blocks, or `method` for all."""
+        if not self.methods:
+            return (self.method,) * num_seeds
+        block = num_seeds // len(self.methods)
+        return tuple(m for m in self.methods for _ in range(block))
+
+
+# (aux reward on, KL on) of the methods `RetrainConfig.methods` can hold.
+METHOD_SWITCHES = {"srlar": (1.0, 1.0), "aux_only": (1.0, 0.0), "kl_only": (0.0, 1.0),
+                   "sac": (0.0, 0.0)}
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -182,7 +199,8 @@ class Config:
     """Of `devices`, how many the seeds are split over (the seeds axis on the device mesh);
     the env batch is split over the other devices / seed_devices."""
     seed: int = 0
-    """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i]."""
+    """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i]
+    (with retrain.methods, the split into num_seeds / len(methods) keys, one per seed of a block)."""
     total_env_steps: int = 20_000_000
     """Environment steps per seed, including the random-action prefill."""
     episode_length: int = envs.EPISODE_LENGTH
@@ -349,6 +367,17 @@ def validate(c: Config) -> None:
              "is set by the trainer from retrain.kl_start_update; leave it at 0")
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
+    if r.methods:
+        bad = [m for m in r.methods if m not in METHOD_SWITCHES]
+        _require(not bad, "retrain.methods",
+                 f"can hold {', '.join(METHOD_SWITCHES)} (srlar's program), got {', '.join(map(repr, bad))}")
+        _require(len(set(r.methods)) == len(r.methods), "retrain.methods",
+                 f"names each method once, got {' '.join(r.methods)}")
+        _require(r.method == "srlar", "retrain.methods",
+                 f"runs srlar's program: leave retrain.method at srlar (got {r.method!r})")
+        _require(c.phase == "recover", "retrain.methods", "is for phase recover")
+        _require(c.num_seeds % len(r.methods) == 0, "retrain.methods",
+                 f"needs num_seeds ({c.num_seeds}) to be a multiple of its {len(r.methods)} methods")
     _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps",
                       "encoder_update_every"), "retrain.")
     _require(c.grad_updates_per_iteration % r.encoder_update_every == 0,

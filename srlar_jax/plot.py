@@ -123,6 +123,16 @@ def load_metrics(run_dir) -> dict[str, np.ndarray]:
     return {c: np.array([_float(r.get(c)) for r in rows]) for c in columns}
 
 
+def load_seed_methods(run_dir) -> list[str] | None:
+    """Each row's method of a run with retrain.methods (metrics.csv's "method" column); None
+    for a run of one method."""
+    with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        if "method" not in (reader.fieldnames or []):
+            return None
+        return [r["method"] for r in reader]
+
+
 def seed_curves(metrics: dict[str, np.ndarray], column: str
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, tuple]]:
     """(x, mean, std, per_seed) of `column` over chunks: x = the chunk's env steps per seed
@@ -224,8 +234,17 @@ def figure(run_dir):
     title, phase = _run_title(run_dir)
     metrics = _mask_no_return(metrics)
     n_seeds = len(np.unique(metrics.get("seed", np.zeros(1))))
-    if n_seeds > 1:
-        title += f"\nline: mean over {n_seeds} seeds, band: +-1 std, thin lines: each seed"
+    row_methods = load_seed_methods(run_dir)
+    if row_methods is not None:  # one colour per method, its seeds' mean and band
+        names = list(dict.fromkeys(row_methods))
+        of = np.asarray(row_methods)
+        groups = [(name, {k: v[of == name] for k, v in metrics.items()}) for name in names]
+        title += (f"\nline: mean over each method's {n_seeds // len(names)} seeds, band: +-1 std, "
+                  "thin lines: each seed")
+    else:
+        groups = [(None, metrics)]
+        if n_seeds > 1:
+            title += f"\nline: mean over {n_seeds} seeds, band: +-1 std, thin lines: each seed"
     shown = [p for p in panels(phase) if p.columns[0] in metrics]
     if not shown:
         wanted = sorted({p.columns[0] for p in panels(phase)})
@@ -241,12 +260,15 @@ def figure(run_dir):
     fig.suptitle(title, fontsize=11)
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     for ax, panel in zip(axes, shown):
-        for i, col in enumerate(c for c in panel.columns if c in metrics):
-            x, mean, std, per_seed = seed_curves(metrics, col)
+        # A run of several methods draws each method's first column of the panel.
+        curves = [(i, col, name, sub) for i, col in enumerate(c for c in panel.columns if c in metrics)
+                  for name, sub in groups if name is None or i == 0]
+        for n, (i, col, name, sub) in enumerate(curves):
+            x, mean, std, per_seed = seed_curves(sub, col)
             if not len(x):
                 continue
-            color = f"C{i}"
-            label = LABELS.get(col, col.split("/", 1)[-1])
+            color = f"C{n}" if name is not None else f"C{i}"
+            label = name if name is not None else LABELS.get(col, col.split("/", 1)[-1])
             if len(per_seed) > 1:
                 for sx, sy in per_seed.values():
                     ax.plot(sx, sy, color=color, lw=0.6, alpha=0.35)
@@ -274,7 +296,7 @@ def figure(run_dir):
         ax.xaxis.set_major_formatter(FuncFormatter(_fmt_steps))
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
-        if len(panel.columns) > 1:
+        if len(panel.columns) > 1 or len(groups) > 1:
             ax.legend(fontsize=7, loc="best")
     spare = axes[len(shown):]
     for ax in spare:

@@ -58,6 +58,9 @@ class RetrainState:
     anchor_set: AnchorSet
     label_q_params: dict  # pi_pre's target critic, frozen: V(s') of the return labels
     pending: PendingEpisodes  # retrain.return_label "episode": the episodes being collected
+    # retrain.methods: this seed's (aux reward on, KL on), 0 or 1 each (`with_seed_methods`);
+    # None where every seed runs retrain.method.
+    switches: jax.Array | None = None
 
 
 class Retrainer(NamedTuple):
@@ -207,8 +210,10 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
         # sac_state holds all of pi_pre's networks here, its critic included.
+        switches = jnp.ones(2) if r.methods else None  # set per seed by `with_seed_methods`
         return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params,
-                            PendingEpisodes.empty(config.num_envs, config.episode_length))
+                            PendingEpisodes.empty(config.num_envs, config.episode_length),
+                            switches)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
         if r.return_range == "anchor_set":  # fixed at the anchor set's range by init
@@ -306,6 +311,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool, phi=phi,
                                         key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
+            if rstate.switches is not None:  # this seed's method (retrain.methods)
+                applies = applies * rstate.switches[0]
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
                 "retrain/aux_reward": jnp.mean(r_aux),
@@ -329,7 +336,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                     aset.obs.shape[0])]
         with jax.named_scope("sac_update"):
-            sac_state, sac_metrics = sac.update(sac_state, batch, key, kl_states)
+            sac_state, sac_metrics = sac.update(
+                sac_state, batch, key, kl_states,
+                None if rstate.switches is None else rstate.switches[1])
         return sac_state, rstate, {**sac_metrics, **metrics}
 
     return Retrainer(init, label_returns, label_episodes, observe_returns, update, aux_rewards,

@@ -217,11 +217,12 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         """The networks' input: obs normalised by `normalizer`, if the config says so."""
         return normalizer.normalize(obs) if config.normalize_observations else obs
 
-    def update(state: SACState, batch: Transition, key, kl_states=None
+    def update(state: SACState, batch: Transition, key, kl_states=None, kl_weight=None
                ) -> tuple[SACState, dict]:
         """One gradient step of critic, actor and temperature, then the target update.
         `kl_states` (raw observations, (M, obs_size)): the states of the KL term when
-        `kl_where="anchor_set"`, required then and refused otherwise."""
+        `kl_where="anchor_set"`, required then and refused otherwise. `kl_weight` (a traced
+        0 or 1, e.g. per seed): multiplies the KL term; None leaves it as the config says."""
         if config.kl_beta > 0 and (config.kl_where == "anchor_set") != (kl_states is not None):
             raise ValueError(
                 "kl_where='anchor_set' takes the KL's states from update(..., kl_states=...); "
@@ -264,6 +265,8 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
             u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
             consolidation = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
         kl_scale = (state.num_updates >= config.kl_start_update).astype(jnp.float32)
+        if kl_weight is not None:
+            kl_scale = kl_scale * kl_weight
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
             state.policy_params, q_params, alpha, obs, k_pi, reference, consolidation, kl_scale)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)

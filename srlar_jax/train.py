@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import os
 from typing import Any, Callable, NamedTuple
 
@@ -29,7 +30,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from srlar_jax import envs, parallel, replay, retrain, sero as sero_lib
-from srlar_jax.config import Config
+from srlar_jax.config import METHOD_SWITCHES, Config
 from srlar_jax.replay import BufferState, ReplayBuffer, Transition
 from srlar_jax.sac import SAC, SACState, make_sac
 
@@ -502,6 +503,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 def make_train(config: Config, initial_networks: dict | None = None
                ) -> Callable[[jax.Array], tuple[RunState, dict]]:
     """A pure `train(key) -> (final RunState, metrics stacked over chunks)` for one seed."""
+    if config.retrain.methods:
+        raise ValueError("retrain.methods gives the seeds of a batched run their methods "
+                         "(compiled_seed_functions); make_train runs one seed: set "
+                         "retrain.method instead")
     trainer = make_trainer(config, initial_networks)
 
     def train(key):
@@ -547,8 +552,11 @@ def device_memory_limit() -> tuple[int | None, str]:
 
 def seed_keys(config: Config, mesh: Mesh | None = None) -> jax.Array:
     """The seeds' PRNG keys; with a mesh, laid out over its "seeds" axis (a multi-host jit
-    takes global arrays only)."""
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+    takes global arrays only). With retrain.methods every method's block of seeds gets the
+    same keys: seed i of each block is seed i of a run of that method alone."""
+    methods = max(len(config.retrain.methods), 1)
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds // methods),
+                    (methods, 1))
     return keys if mesh is None else parallel.global_array(keys, parallel.seeds_sharding(mesh))
 
 
@@ -573,13 +581,29 @@ def seed_layout(trainer: Trainer):
     return parallel.seeds_sharding(mesh), parallel.run_state_shardings(mesh, shape)
 
 
-def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=(), in_axes=0):
-    """fn vmapped over seeds (`in_axes`) and jitted; on the trainer's mesh with those
-    shardings, the seeds' axis named "seeds" for the functions' sharding constraints."""
+def with_seed_methods(config: Config, run_state: RunState) -> RunState:
+    """A seeds-batched RunState with each seed's method switches of retrain.methods set
+    (`RetrainState.switches`); unchanged without retrain.methods."""
+    if not config.retrain.methods:
+        return run_state
+    switches = jnp.asarray([METHOD_SWITCHES[m] for m in
+                            config.retrain.seed_methods(config.num_seeds)], jnp.float32)
+    return run_state.replace(retrain=run_state.retrain.replace(switches=switches))
+
+
+def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=(), in_axes=0,
+                    then=None):
+    """fn vmapped over seeds (`in_axes`), followed by `then` on the batched result, and
+    jitted; on the trainer's mesh with those shardings, the seeds' axis named "seeds" for the
+    functions' sharding constraints."""
+    mapped = (jax.vmap(fn, in_axes=in_axes) if trainer.mesh is None
+              else jax.vmap(fn, in_axes=in_axes, spmd_axis_name="seeds"))
+    if then is not None:
+        mapped = (lambda f: lambda *a: then(f(*a)))(mapped)
     if trainer.mesh is None:
-        return jax.jit(jax.vmap(fn, in_axes=in_axes), donate_argnums=donate)
-    return jax.jit(jax.vmap(fn, in_axes=in_axes, spmd_axis_name="seeds"),
-                   in_shardings=in_shardings, out_shardings=out_shardings, donate_argnums=donate)
+        return jax.jit(mapped, donate_argnums=donate)
+    return jax.jit(mapped, in_shardings=in_shardings, out_shardings=out_shardings,
+                   donate_argnums=donate)
 
 
 def prefill_flag(trainer: Trainer, prefill: bool) -> jax.Array:
@@ -612,7 +636,8 @@ def compiled_seed_functions(trainer: Trainer, layout=None):
     rows over "data") and stays so from chunk to chunk. `layout`: `seed_layout(trainer)`, if
     already at hand."""
     keys, state = layout or seed_layout(trainer)
-    return (_jit_over_seeds(trainer, trainer.start, keys, state),
+    return (_jit_over_seeds(trainer, trainer.start, keys, state,
+                            then=functools.partial(with_seed_methods, trainer.config)),
             _jit_over_seeds(trainer, trainer.run_chunk, (state, _flag_sharding(trainer)),
                             (state, keys), donate=0, in_axes=(0, None)))
 

@@ -240,3 +240,17 @@ def test_figure5_single_seed_band_is_episode_spread(tmp_path):
     assert "1 seed" in what
     figure5.plot(groups, tmp_path / "one.png")
     assert (tmp_path / "one.png").stat().st_size > 10_000
+
+
+def test_a_run_of_several_methods_is_grouped_by_each_seeds_method(tmp_path):
+    # retrain.methods: one directory, a block of seeds per method; the reports group each
+    # block under its method, as if each had been a run of its own.
+    returns = np.array([[1.0] * 3, [2.0] * 3, [10.0] * 3, [20.0] * 3, [5.0] * 3, [7.0] * 3])
+    path = write_run(tmp_path / "ant-methods", "ant", "srlar", returns, np.ones((6, 3)))
+    meta = json.loads((path / "config.json").read_text())
+    meta["config"]["retrain"]["methods"] = ["srlar", "sac", "kl_only"]
+    (path / "config.json").write_text(json.dumps(meta))
+    groups, _ = _results.load_groups([path])
+    assert set(groups) == {("ant", "srlar"), ("ant", "sac"), ("ant", "kl_only")}
+    for method, want in (("srlar", [1.0, 2.0]), ("sac", [10.0, 20.0]), ("kl_only", [5.0, 7.0])):
+        np.testing.assert_array_equal(groups[("ant", method)].finals("eval/return"), want)

@@ -322,3 +322,21 @@ def test_plot_fractions_on_fixed_axes_labels_explained_and_method_panels(tmp_pat
     # A constant series gets a range around its value, not matplotlib's +-0.04 about it.
     lo, hi = axes["SRL-AR: encoder loss (Eq. 1)"].get_ylim()
     assert lo < 2.0 < hi and hi - lo > 0.15
+
+
+def test_plot_of_a_run_of_several_methods_draws_each_methods_seed_mean(tmp_path):
+    run = tmp_path / "run"
+    _write_metrics(run, seeds=4, chunks=3)
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["method"] + list(rows[0]))
+        w.writeheader()
+        for r in rows:  # seeds 0-1 srlar (return = 1000 x chunk), 2-3 sac (0)
+            srlar = int(r["seed"]) < 2
+            w.writerow({**r, "method": "srlar" if srlar else "sac",
+                        "eval/return": 1000.0 * int(r["chunk"]) if srlar else 0.0})
+    ax = {a.get_title(): a for a in plot.figure(run).axes}["eval return (OOD reward 0)"]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["srlar", "sac"]
+    means = {ln.get_label(): ln.get_ydata() for ln in ax.get_lines() if ln.get_label() in ("srlar", "sac")}
+    np.testing.assert_allclose(means["srlar"], [1000, 2000, 3000])
+    np.testing.assert_allclose(means["sac"], [0, 0, 0])

@@ -569,3 +569,95 @@ def test_pairs_change_only_the_encoders_step():
                        pos, pos[perm])
         np.testing.assert_allclose(float(got[pairs][2]["encoder/loss"]), float(want),
                                    rtol=1e-5, err_msg=pairs)
+
+
+def _methods_step_inputs(seed):
+    """`_srlar_step_inputs` with retrain.methods set and the KL of Eq. 3 on (beta 0.1) in the
+    retrainer's SAC, as the trainer builds it: (retrainer, SAC, plain SAC without the KL,
+    sac state, retrain state, batch, ood)."""
+    from srlar_jax import retrain
+    from srlar_jax.sac import make_sac
+
+    _, state, rstate, batch, ood = _srlar_step_inputs(seed)
+    base, env, _ = _srlar_parts()
+    cfg = dataclasses.replace(base, num_seeds=4, retrain=dataclasses.replace(
+        base.retrain, methods=("srlar", "aux_only", "kl_only", "sac")))
+    kl_sac = make_sac(env.observation_size, env.action_size,
+                      dataclasses.replace(cfg.sac, kl_beta=cfg.retrain.kl_beta))
+    plain = make_sac(env.observation_size, env.action_size, cfg.sac)
+    retrainer = retrain.make_retrainer(cfg, env, kl_sac, rstate.anchor_set)
+    assert retrainer.init(state, jax.random.PRNGKey(2)).switches.tolist() == [1.0, 1.0]
+    # pi_pre apart from the policy, so that the KL and its gradient are not 0.
+    state = state.replace(reference_policy_params=plain.init(jax.random.PRNGKey(99)).policy_params)
+    return retrainer, kl_sac, plain, state, rstate, batch, ood
+
+
+def test_a_seeds_method_switches_its_aux_reward_and_kl():
+    # retrain.methods: one srlar program, each seed's switches from its method. Each seed's SAC
+    # step equals SAC's own step on the batch its method would see: the reward with r_aux
+    # where the next state is OOD (srlar, aux_only) or without, the actor loss with the KL
+    # (srlar, kl_only) or without; the key is the one the step hands SAC.
+    retrainer, kl_sac, plain, state, rstate, batch, ood = _methods_step_inputs(11)
+    key = jax.random.PRNGKey(6)
+    step = jax.jit(retrainer.update)
+    k_anchor, _, _, k_sac = jax.random.split(key, 4)
+    r_aux = retrainer.aux_rewards(state, rstate, batch, batch.obs, batch.action, k_anchor)
+    sac_steps = {True: jax.jit(kl_sac.update), False: jax.jit(plain.update)}
+    policies = []
+    for method, (aux_on, kl_on) in config_lib.METHOD_SWITCHES.items():
+        got, _, m = step(state, rstate.replace(switches=jnp.asarray([aux_on, kl_on])), batch, key)
+        seen = batch.replace(reward=batch.reward + aux_on * ood * r_aux)
+        want, _ = sac_steps[bool(kl_on)](state, seen, k_sac)
+        for a, b in zip(jax.tree.leaves((got.policy_params, got.q_params, got.log_alpha)),
+                        jax.tree.leaves((want.policy_params, want.q_params, want.log_alpha))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=method)
+        np.testing.assert_allclose(float(m["retrain/aux_reward_applied"]),
+                                   float(jnp.mean(aux_on * ood * r_aux)), rtol=1e-5, atol=1e-8)
+        policies.append(jax.tree.leaves(got.policy_params)[0])
+    # The four steps differ: each switch changes the update.
+    assert len({np.asarray(p).tobytes() for p in policies}) == 4
+
+
+def test_srlars_switches_on_leave_its_step_as_it_is_without_methods():
+    # A srlar seed of a retrain.methods run takes, bit for bit, the step of a srlar run.
+    retrainer, kl_sac, _, state, rstate, batch, _ = _methods_step_inputs(12)
+    from srlar_jax import retrain
+
+    cfg, env, _ = _srlar_parts()
+    alone = retrain.make_retrainer(cfg, env, kl_sac, rstate.anchor_set)
+    key = jax.random.PRNGKey(8)
+    got = retrainer.update(state, rstate.replace(switches=jnp.ones(2)), batch, key)
+    want = alone.update(state, rstate.replace(switches=None), batch, key)
+    for a, b in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(want[:2])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
+    cfg = dataclasses.replace(_tiny("srlar"), num_seeds=6, retrain=dataclasses.replace(
+        _tiny("srlar").retrain, methods=("srlar", "sac", "kl_only")))
+    assert cfg.retrain.seed_methods(6) == ("srlar", "srlar", "sac", "sac", "kl_only", "kl_only")
+    keys = np.asarray(train.seed_keys(cfg))
+    alone = np.asarray(train.seed_keys(dataclasses.replace(cfg, num_seeds=2, retrain=_tiny("srlar").retrain)))
+    for block in range(3):
+        np.testing.assert_array_equal(keys[2 * block: 2 * block + 2], alone)
+    rs = jax.eval_shape(jax.vmap(train.make_trainer(cfg, _pi_pre(cfg)).start),
+                        jax.ShapeDtypeStruct((6, 2), jnp.uint32))
+    switches = train.with_seed_methods(cfg, jax.tree.map(jnp.zeros_like, rs)).retrain.switches
+    np.testing.assert_array_equal(switches, [[1, 1], [1, 1], [0, 0], [0, 0], [0, 1], [0, 1]])
+    with pytest.raises(ValueError, match="retrain.methods"):
+        train.make_train(cfg, _pi_pre(cfg))
+
+
+@pytest.mark.parametrize("methods, fields, match", [
+    (("srlar", "sero"), {}, "can hold"),
+    (("srlar", "srlar"), {}, "once"),
+    (("srlar", "sac"), {"num_seeds": 3}, "multiple"),
+    (("srlar", "sac"), {"phase": "train"}, "phase recover"),
+    (("srlar", "sac"), {"method": "sac"}, "leave retrain.method at srlar"),
+])
+def test_bad_retrain_methods_are_refused_by_name(methods, fields, match):
+    base = _tiny("srlar")
+    retrain_fields = {"methods": methods, **({"method": fields.pop("method")} if "method" in fields else {})}
+    with pytest.raises(config_lib.ConfigError, match=match):
+        dataclasses.replace(base, num_seeds=fields.pop("num_seeds", 2),
+                            retrain=dataclasses.replace(base.retrain, **retrain_fields), **fields)
