@@ -851,20 +851,26 @@ def _main(argv=None) -> int:
     print(f"done in {_fmt_time(summary['total_seconds'])}: eval return "
           f"{np.mean(last['eval/return']):.1f}, forward velocity "
           f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)
-    for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return)):
+    for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return),
+                               summary["env_steps_per_seed"] if stopped_early else None):
         print("  " + line, flush=True)
     return 0
 
 
-def _closing_lines(cfg, run_dir, size_note: str, ratio: bool) -> list[str]:
-    """Three lines: what the figures mean, what the run was, the next commands."""
+def _closing_lines(cfg, run_dir, size_note: str, ratio: bool,
+                   stopped_at: int | None = None) -> list[str]:
+    """Three lines: what the figures mean, what the run was (`stopped_at`: the env steps per
+    seed where the time limit stopped it), the next commands."""
     meaning = ("eval return: the task reward of deterministic episodes"
                + (", 0 while out of distribution (the paper's score); returned: the share of "
                   "them that got back to the training distribution" if cfg.phase == "recover"
                   else ""))
     if ratio:
         meaning += "; ratio: eval return / pi_pre's normal-env return"
-    what = (f"{_fmt_steps(cfg.total_env_steps)} env steps per seed"
+    what = ((f"{_fmt_steps(stopped_at)} of " if stopped_at is not None else "")
+            + f"{_fmt_steps(cfg.total_env_steps)} env steps per seed"
+            + (f" (stopped by the time limit; --resume {run_dir} continues it)"
+               if stopped_at is not None else "")
             + (" (a CPU demonstration: far too short to recover; a GPU runs the full protocol)"
                if size_note.startswith("demo") and cfg.phase == "recover" else ""))
     nxt = (f"next: python -m srlar_jax.plot {run_dir} | python -m srlar_jax.evaluate --run "

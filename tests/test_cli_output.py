@@ -238,3 +238,15 @@ def test_the_compile_notice_quotes_the_longest_compile_of_a_run_like_it(tmp_path
     assert "a minute or two" in cli._compile_notice(str(tmp_path), other)
     cli._record_compile_time("none", cfg, 99.0)  # the cache turned off: nothing written
     assert "up to about 31 s" in cli._compile_notice(str(tmp_path), cfg)
+
+
+def test_the_closing_lines_say_where_a_time_limit_stopped_the_run():
+    from srlar_jax import cli, config as config_lib
+
+    cfg = config_lib.preset("ant", "full", "recover")
+    done = cli._closing_lines(cfg, "runs/x", "full", True)
+    stopped = cli._closing_lines(cfg, "runs/x", "full", True, stopped_at=554_544)
+    assert done[1] == "1.00M env steps per seed"
+    assert stopped[1] == ("554.5k of 1.00M env steps per seed (stopped by the time limit; "
+                          "--resume runs/x continues it)")
+    assert done[0] == stopped[0] and done[2] == stopped[2]
