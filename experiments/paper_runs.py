@@ -6,8 +6,9 @@
     # the next call: the same command (on a machine still warm; runs/ must still be there)
 
 Jobs, in order, per task: one retraining run per method, each from the task's shipped pi_pre
-(`srlar_jax/assets/pretrained/<task>`, and `<task>-sero`, SeRO's dropout-trained one, for
-sero). With `--pi-pre train` the pi_pre are trained first instead, all seeds in one program
+(`srlar_jax/assets/pretrained/<model>/<task>`, and `<task>-sero`, SeRO's dropout-trained one,
+for sero). With `--one-program` the methods other than sero are one job
+(`retrain-<task>-srlar-sac...`, `--retrain.methods`), its --num-seeds multiplied by their count. With `--pi-pre train` the pi_pre are trained first instead, all seeds in one program
 (the CLI keeps its best seed): `train-<task>` (the training phase) for the other methods and
 `train-<task>-sero` (`--phase train --retrain.method sero`; left out when sero is not asked
 for) for sero.
@@ -38,7 +39,11 @@ from srlar_jax import cli
 from srlar_jax.config import SIZES
 
 
-def jobs(tasks, methods, pi_pre: str) -> list[dict]:
+ONE_PROGRAM = ("srlar", "aux_only", "kl_only", "sac")
+"""The methods `--one-program` runs together (`--retrain.methods`): all but sero."""
+
+
+def jobs(tasks, methods, pi_pre: str, one_program: bool = False) -> list[dict]:
     out = []
     for task in tasks:
         if pi_pre == "train":
@@ -46,12 +51,34 @@ def jobs(tasks, methods, pi_pre: str) -> list[dict]:
             if "sero" in methods:
                 out.append({"name": f"train-{task}-sero", "args": [
                     "--env", task, "--phase", "train", "--retrain.method", "sero"]})
+        together = [m for m in methods if m in ONE_PROGRAM] if one_program else []
+        if len(together) > 1:
+            out.append({"name": f"retrain-{task}-{'-'.join(together)}",
+                        "pre": None if pi_pre == "shipped" else f"train-{task}",
+                        "methods": together,
+                        "args": ["--env", task, "--phase", "recover", "--retrain.methods", *together]})
         for m in methods:
+            if len(together) > 1 and m in together:
+                continue
             pre = (None if pi_pre == "shipped" else
                    f"train-{task}-sero" if m == "sero" else f"train-{task}")
             out.append({"name": f"retrain-{task}-{m}", "pre": pre,
                         "args": ["--env", task, "--phase", "recover", "--retrain.method", m]})
     return out
+
+
+def seeds_for(job: dict, extra: list[str]) -> list[str]:
+    """`extra` with its --num-seeds (1 if absent) multiplied by the job's methods: each of a
+    one-program job's methods gets the seeds a run of its own would."""
+    if "methods" not in job:
+        return extra
+    extra = list(extra)
+    k = len(job["methods"])
+    if "--num-seeds" in extra:
+        i = extra.index("--num-seeds") + 1
+        extra[i] = str(int(extra[i]) * k)
+        return extra
+    return extra + ["--num-seeds", str(k)]
 
 
 def state(run: pathlib.Path) -> str:
@@ -77,6 +104,9 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--pi-pre", choices=("shipped", "train"), default="shipped",
                    help="pi_pre of every method: the shipped policies, or training runs made first")
+    p.add_argument("--one-program", action="store_true",
+                   help="run the methods other than sero as one job, one program "
+                        "(--retrain.methods), each with --num-seeds seeds")
     p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--budget", type=float, default=540, help="seconds this call may use")
     p.add_argument("--min-seconds", type=float, default=120,
@@ -88,7 +118,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     a.root.mkdir(parents=True, exist_ok=True)
     out = pathlib.Path(os.environ["OUT"]) if os.environ.get("OUT") else None
-    queue = jobs(a.tasks, a.methods, a.pi_pre)
+    queue = jobs(a.tasks, a.methods, a.pi_pre, a.one_program)
     status, failed = {}, False
     for job in queue:
         run = a.root / job["name"]
@@ -106,7 +136,7 @@ def main(argv=None) -> int:
             continue
         cmd = [sys.executable, "-m", "srlar_jax.train", *job["args"], "--size", a.size,
                "--time-limit", f"{max(left, 1):.0f}", "--checkpoint-every", str(a.checkpoint_every),
-               "--keep-checkpoints", "1", *extra]
+               "--keep-checkpoints", "1", *seeds_for(job, extra)]
         if pre is not None:
             cmd += ["--retrain.pretrained", str(a.root / pre / "pretrained")]
         cmd += ["--resume", str(run)] if st == "started" else ["--run-dir", str(run)]

@@ -279,3 +279,19 @@ def test_paper_phase_packs_each_runs_results_and_resumes_a_started_run(tmp_path)
         assert "policy/a" in policy
     phase()
     assert "--resume runs/paper-ant-recover-sero" in (out / "recover-sero.log").read_text()
+
+
+def test_paper_runs_one_program_runs_the_sac_based_methods_as_one_job(tmp_path, monkeypatch):
+    import paper_runs
+
+    queue = paper_runs.jobs(["ant"], ["srlar", "sero", "sac", "kl_only"], "shipped", one_program=True)
+    assert [j["name"] for j in queue] == ["retrain-ant-srlar-sac-kl_only", "retrain-ant-sero"]
+    fake = _StandInCLI()
+    assert _queue(monkeypatch, tmp_path, fake, "--tasks", "hopper", "--methods", "srlar", "sac",
+                  "--size", "demo", "--one-program", "--", "--num-seeds", "5") == 0
+    ((name, argv),) = fake.calls
+    assert name == "retrain-hopper-srlar-sac"
+    assert argv[argv.index("--retrain.methods") + 1: argv.index("--retrain.methods") + 3] == [
+        "srlar", "sac"]
+    assert argv[argv.index("--num-seeds") + 1] == "10"  # 5 per method
+    assert paper_runs.seeds_for(queue[0], []) == ["--num-seeds", "3"]
