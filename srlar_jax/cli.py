@@ -20,6 +20,7 @@ import dataclasses
 import datetime
 import io
 import json
+import math
 import os
 import pathlib
 import re
@@ -488,6 +489,7 @@ class ChunkStep:
         self._train = train_lib.prefill_flag(trainer, False)
         self._evaluate, self.evaluate_compile_seconds = None, None
         self.waited = 0.0  # seconds the last call spent waiting for the evaluation's compile
+        self.evaluation_seconds = math.nan  # the last call's evaluation program (split only)
 
     def prefill(self, rs):
         """The run's prefill, waited for: the state it leaves."""
@@ -498,11 +500,16 @@ class ChunkStep:
         if not self.split:
             return self.chunk(rs, self._train)
         rs, m, k_eval = self.chunk(rs, self._train)
+        # The training part done first: `waited` is then only the compile time left after it
+        # (training runs on the device while the compile runs), not the training too.
+        jax.block_until_ready(m)
         if self._evaluate is None:
             t = time.time()
             self._evaluate, self.evaluate_compile_seconds = self._compiling.result(1)
             self.waited = time.time() - t
-        m.update(self._evaluate(rs.sac, k_eval))
+        t = time.time()
+        m.update(jax.block_until_ready(self._evaluate(rs.sac, k_eval)))
+        self.evaluation_seconds = time.time() - t
         return rs, m
 
 
@@ -750,6 +757,7 @@ def _main(argv=None) -> int:
             steps = int(np.asarray(m["env_steps"])[0])
             rows = [{"chunk": c + 1, "seed": s, **({"method": seed_methods[s]} if by_method else {}),
                      "wall_time": round(wall, 3), "chunk_seconds": round(dt, 3),
+                     "evaluation_seconds": round(step.evaluation_seconds, 3),
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
                     for s in range(cfg.num_seeds)]
             if writer is None:

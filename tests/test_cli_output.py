@@ -250,3 +250,42 @@ def test_the_closing_lines_say_where_a_time_limit_stopped_the_run():
     assert stopped[1] == ("554.5k of 1.00M env steps per seed (stopped by the time limit; "
                           "--resume runs/x continues it)")
     assert done[0] == stopped[0] and done[2] == stopped[2]
+
+
+def test_the_first_chunk_waits_only_for_the_compile_left_after_its_training(monkeypatch):
+    # The chunk's training runs on the device (here: a leaf that is ready 0.3 s after
+    # dispatch) while the evaluation's program compiles (ready 0.5 s after it). ChunkStep.waited
+    # is the 0.2 s the compile outlasts the training, so the rate the CLI derives from
+    # chunk time - waited counts the training, and the evaluation is timed on its own.
+    import time
+
+    from srlar_jax import cli
+
+    class Pending:
+        def __init__(self, ready_at):
+            self.ready_at = ready_at
+
+        def block_until_ready(self):
+            time.sleep(max(0.0, self.ready_at - time.time()))
+            return self
+
+    class Compiling:
+        def __init__(self, ready_at):
+            self.ready_at = ready_at
+
+        def result(self, i):
+            time.sleep(max(0.0, self.ready_at - time.time()))
+            return (lambda sac, key: {"eval/return": Pending(time.time() + 0.1)}), 0.5
+
+    class RS:
+        sac = None
+
+    t0 = time.time()
+    step = cli.ChunkStep.__new__(cli.ChunkStep)
+    step.chunk = lambda rs, flag: (rs, {"train/return": Pending(t0 + 0.3)}, None)
+    step._compiling, step.split, step._train = Compiling(t0 + 0.5), True, False
+    step._evaluate, step.evaluate_compile_seconds, step.waited = None, None, 0.0
+    _, m = step(RS())
+    assert set(m) == {"train/return", "eval/return"}
+    assert 0.15 < step.waited < 0.3
+    assert 0.08 < step.evaluation_seconds < 0.2

@@ -104,6 +104,8 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["chunk"]) for r in rows] == [1, 2]
     assert "eval/return" in rows[0] and "env_steps" in rows[0]
+    # The evaluation's own program, timed apart from the chunk's training.
+    assert 0 < float(rows[0]["evaluation_seconds"]) < float(rows[0]["chunk_seconds"])
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps_per_seed"] >= 448
     assert (run / "policy").is_dir() and len(list((run / "checkpoints").iterdir())) == 2
@@ -236,7 +238,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     assert [r["chunk"] for r in b] == [str(c) for c in range(1, 7)]  # none lost or repeated
     for ra, rb in zip(a, b):
         for k in ra:
-            if k not in ("wall_time", "chunk_seconds"):
+            if k not in ("wall_time", "chunk_seconds", "evaluation_seconds"):
                 assert ra[k] == rb[k], (k, ra[k], rb[k])
     pa, pb = (checkpoint.saved_shapes(d / "policy") for d in (unbroken, run))
     assert pa == pb
