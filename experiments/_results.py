@@ -62,6 +62,7 @@ class Run:
     summary: dict[str, Any] | None
     seeds: tuple[Seed, ...]
     of_method: str | None = None  # one method's block of a run with retrain.methods
+    program_seeds: int | None = None  # then: the seeds of the whole program, every method's
 
     @property
     def config(self) -> dict[str, Any]:
@@ -82,7 +83,7 @@ class Run:
         if not methods or self.of_method:
             return [self]
         block = self.config["num_seeds"] // len(methods)
-        return [dataclasses.replace(self, of_method=m, seeds=tuple(
+        return [dataclasses.replace(self, of_method=m, program_seeds=len(self.seeds), seeds=tuple(
             s for s in self.seeds if s.index // block == j)) for j, m in enumerate(methods)]
 
     @property
@@ -224,10 +225,12 @@ def chunk_seconds(run: Run) -> np.ndarray:
 
 
 def env_steps_per_second(run: Run) -> float | None:
-    """Env steps per second of the run, all its seeds together, from metrics.csv: the env
-    steps after the first chunk over those chunks' seconds (the first chunk's env steps
-    include the replay prefill). None when fewer than two chunks or no chunk_seconds."""
+    """Env steps per second of the run, all its seeds together (for one method of a
+    retrain.methods run, the whole program's), from metrics.csv: the env steps after the first
+    chunk over those chunks' seconds (the first chunk's env steps include the replay
+    prefill). None when fewer than two chunks or no chunk_seconds."""
     steps, secs = run.seeds[0].column("env_steps"), run.seeds[0].column("chunk_seconds")
     if len(steps) < 2 or not np.all(np.isfinite(secs[1:])) or np.sum(secs[1:]) <= 0:
         return None
-    return float((steps[-1] - steps[0]) * len(run.seeds) / np.sum(secs[1:]))
+    seeds = run.program_seeds or len(run.seeds)  # a methods run's block: the whole program's
+    return float((steps[-1] - steps[0]) * seeds / np.sum(secs[1:]))

@@ -68,16 +68,19 @@ def jobs(tasks, methods, pi_pre: str, one_program: bool = False) -> list[dict]:
 
 
 def seeds_for(job: dict, extra: list[str]) -> list[str]:
-    """`extra` with its --num-seeds (1 if absent) multiplied by the job's methods: each of a
-    one-program job's methods gets the seeds a run of its own would."""
+    """`extra` with its --num-seeds (1 if absent) multiplied by the job's methods: each method
+    of a one-program job gets --num-seeds seeds."""
     if "methods" not in job:
         return extra
     extra = list(extra)
     k = len(job["methods"])
-    if "--num-seeds" in extra:
-        i = extra.index("--num-seeds") + 1
-        extra[i] = str(int(extra[i]) * k)
-        return extra
+    for i, arg in enumerate(extra):
+        if arg == "--num-seeds":
+            extra[i + 1] = str(int(extra[i + 1]) * k)
+            return extra
+        if arg.startswith("--num-seeds="):
+            extra[i] = f"--num-seeds={int(arg.split('=', 1)[1]) * k}"
+            return extra
     return extra + ["--num-seeds", str(k)]
 
 
@@ -106,7 +109,7 @@ def main(argv=None) -> int:
                    help="pi_pre of every method: the shipped policies, or training runs made first")
     p.add_argument("--one-program", action="store_true",
                    help="run the methods other than sero as one job, one program "
-                        "(--retrain.methods), each with --num-seeds seeds")
+                        "(--retrain.methods), each method with --num-seeds seeds")
     p.add_argument("--size", default="full", choices=SIZES)
     p.add_argument("--budget", type=float, default=540, help="seconds this call may use")
     p.add_argument("--min-seconds", type=float, default=120,

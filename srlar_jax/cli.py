@@ -329,6 +329,21 @@ def _pretrained_path(source: str, cfg: Config, announce: bool = False) -> pathli
     return path
 
 
+def _row_writer(f, resumed: pathlib.Path | None, first_row: dict) -> csv.DictWriter:
+    """The metrics writer on `f`: a new CSV gets `first_row`'s columns and a header; a resumed
+    one (`resumed`, its path) keeps the columns of its header, so rows of newer code leave out
+    columns the run's older header lacks instead of shifting the others."""
+    header = None
+    if resumed is not None:
+        with open(resumed, newline="") as old:
+            header = next(csv.reader(old), None)
+    writer = csv.DictWriter(f, fieldnames=header or list(first_row), restval="",
+                            extrasaction="ignore")
+    if not header:
+        writer.writeheader()
+    return writer
+
+
 def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
     """Drops metrics rows of chunks after the checkpoint a resumed run continues from, and
     returns the rows kept (none where the run resumes from before its first checkpoint)."""
@@ -761,9 +776,7 @@ def _main(argv=None) -> int:
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
                     for s in range(cfg.num_seeds)]
             if writer is None:
-                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                if not resumed_csv:
-                    writer.writeheader()
+                writer = _row_writer(f, csv_path if resumed_csv else None, rows[0])
             writer.writerows(rows)
             f.flush()
             if main_process:
@@ -835,7 +848,7 @@ def _main(argv=None) -> int:
         "device_kind": devices[0].device_kind, "git_revision": revision,
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
-        "sac": dataclasses.asdict(cfg.sac), "method": cfg.retrain.method, **sero_meta})
+        "sac": dataclasses.asdict(cfg.sac), "method": seed_methods[best], **sero_meta})
     if cfg.phase == "train" and cfg.retrain.method != "sero":
         one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(final_sac))
         n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
@@ -856,8 +869,10 @@ def _main(argv=None) -> int:
         "git_revision": revision,
     }
     checkpoint.write_json(run_dir / "summary.json", summary)
-    print(f"done in {_fmt_time(summary['total_seconds'])}: eval return "
-          f"{np.mean(last['eval/return']):.1f}, forward velocity "
+    ev = np.asarray(last["eval/return"])
+    score = (" / ".join(f"{meth} {ev[np.asarray(seed_methods) == meth].mean():.1f}"
+                        for meth in cfg.retrain.methods) if by_method else f"{ev.mean():.1f}")
+    print(f"done in {_fmt_time(summary['total_seconds'])}: eval return {score}, forward velocity "
           f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)
     for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return),
                                summary["env_steps_per_seed"] if stopped_early else None):

@@ -312,7 +312,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                                         key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
             if rstate.switches is not None:  # this seed's method (retrain.methods)
-                applies = applies * rstate.switches[0]
+                applies = applies & (rstate.switches[0] > 0)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
                 "retrain/aux_reward": jnp.mean(r_aux),

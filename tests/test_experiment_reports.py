@@ -254,3 +254,6 @@ def test_a_run_of_several_methods_is_grouped_by_each_seeds_method(tmp_path):
     assert set(groups) == {("ant", "srlar"), ("ant", "sac"), ("ant", "kl_only")}
     for method, want in (("srlar", [1.0, 2.0]), ("sac", [10.0, 20.0]), ("kl_only", [5.0, 7.0])):
         np.testing.assert_array_equal(groups[("ant", method)].finals("eval/return"), want)
+    # The program's throughput, all 6 seeds: 500 env steps a chunk over CHUNK_SECONDS.
+    (srlar,) = groups[("ant", "srlar")].runs
+    assert _results.env_steps_per_second(srlar) == pytest.approx(6 * 500 / CHUNK_SECONDS)

@@ -640,9 +640,16 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
     alone = np.asarray(train.seed_keys(dataclasses.replace(cfg, num_seeds=2, retrain=_tiny("srlar").retrain)))
     for block in range(3):
         np.testing.assert_array_equal(keys[2 * block: 2 * block + 2], alone)
-    rs = jax.eval_shape(jax.vmap(train.make_trainer(cfg, _pi_pre(cfg)).start),
-                        jax.ShapeDtypeStruct((6, 2), jnp.uint32))
-    switches = train.with_seed_methods(cfg, jax.tree.map(jnp.zeros_like, rs)).retrain.switches
+    # The compiled start sets them (with a saved anchor set: no physics in start).
+    from srlar_jax import retrain
+
+    env = envs.make(cfg.env, "train", cfg.episode_length, model=cfg.model)
+    k = jax.random.split(jax.random.PRNGKey(3), 2)
+    anchors = retrain.AnchorSet(jax.random.normal(k[0], (16, env.observation_size)),
+                                jax.random.uniform(k[1], (16, env.action_size)), jnp.arange(16.0))
+    trainer = train.make_trainer(cfg, {**_pi_pre(cfg), "anchor_set": anchors})
+    start = train.compiled_seed_functions(trainer)[0]
+    switches = start(train.seed_keys(cfg)).retrain.switches
     np.testing.assert_array_equal(switches, [[1, 1], [1, 1], [0, 0], [0, 0], [0, 1], [0, 1]])
     with pytest.raises(ValueError, match="retrain.methods"):
         train.make_train(cfg, _pi_pre(cfg))

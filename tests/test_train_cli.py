@@ -310,3 +310,24 @@ def test_memory_estimate_and_refusal_before_allocation(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "needs at least" in r.stderr and "replay buffer" in r.stderr and "--buffer-size" in r.stderr
     assert not run.exists()
+
+
+@pytest.mark.slow  # a retraining program of its own: minutes on 2 cores
+def test_cli_runs_several_methods_in_one_program_and_labels_each_seed(tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--total-env-steps", "600",
+             "--num-evals", "2", "--episode-length", "30", "--retrain.methods", "srlar", "sac",
+             "--num-seeds", "4", "--run-dir", str(run))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "methods srlar, sac (2 seeds each, one program)" in r.stdout
+    chunk_lines = [ln for ln in r.stdout.splitlines() if ln.startswith("[chunk")]
+    assert len(chunk_lines) == 2 and all("eval return srlar " in ln and " / sac " in ln
+                                         for ln in chunk_lines)
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [(r["seed"], r["method"]) for r in rows[:4]] == [
+        ("0", "srlar"), ("1", "srlar"), ("2", "sac"), ("3", "sac")]
+    applied = {m: [float(r["retrain/aux_reward_applied"]) for r in rows if r["method"] == m]
+               for m in ("srlar", "sac")}
+    assert applied["sac"] == [0.0] * 4 and max(applied["srlar"]) > 0  # sac's reward: no r_aux
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    assert cfg["retrain"]["methods"] == ["srlar", "sac"]
