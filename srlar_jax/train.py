@@ -310,6 +310,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         """Fresh networks and envs, and a buffer prefilled with random-action transitions:
         `start` then the prefill (`prefill_iterations` iterations of random actions, no
         updates), the same computation the CLI runs as `train_chunk(start(key), True)`."""
+        if config.retrain.methods:
+            raise ValueError("retrain.methods gives the seeds of a batched run their methods, "
+                             "which one seed's init cannot know: use compiled_seed_functions "
+                             "(its start sets them), or retrain.method")
         return chunk_loop(start(key), True)[0]
 
     def evaluate(sac_state: SACState, key) -> dict:

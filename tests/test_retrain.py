@@ -653,6 +653,8 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
     np.testing.assert_array_equal(switches, [[1, 1], [1, 1], [0, 0], [0, 0], [0, 1], [0, 1]])
     with pytest.raises(ValueError, match="retrain.methods"):
         train.make_train(cfg, _pi_pre(cfg))
+    with pytest.raises(ValueError, match="retrain.methods"):
+        trainer.init(jax.random.PRNGKey(0))
 
 
 @pytest.mark.parametrize("methods, fields, match", [
