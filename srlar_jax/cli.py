@@ -27,6 +27,7 @@ import re
 import shutil
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 import traceback
@@ -428,8 +429,28 @@ def _prog() -> str:
     return name
 
 
+def _join_help_lines() -> None:
+    """Lets tyro rewrap the fields' docstrings: it joins a docstring's hand-wrapped lines only
+    where a line starts with a letter, and our docstrings' continuation lines start indented,
+    so each hand break stayed in --help. Dedenting those lines first fixes that (for this
+    process's tyro, and idempotently)."""
+    from tyro import _strings
+
+    join = _strings.remove_single_line_breaks
+    if getattr(join, "_srlar_dedents", False):
+        return
+
+    def dedented_join(text: str) -> str:
+        first, _, rest = text.partition("\n")
+        return join(first + ("\n" + textwrap.dedent(rest) if rest else ""))
+
+    dedented_join._srlar_dedents = True
+    _strings.remove_single_line_breaks = dedented_join
+
+
 def parse(argv=None, pre=None) -> tuple[Args, str]:
     """(Args, the size note); `pre` is `_pre_parse(argv)` if the caller already has it."""
+    _join_help_lines()
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = pre or _pre_parse(argv)
     if pre.env not in envs.TASKS:

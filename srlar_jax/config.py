@@ -199,8 +199,8 @@ class Config:
     """Of `devices`, how many the seeds are split over (the seeds axis on the device mesh);
     the env batch is split over the other devices / seed_devices."""
     seed: int = 0
-    """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i]
-    (with retrain.methods, the split into num_seeds / len(methods) keys, one per seed of a block)."""
+    """Base PRNG seed; seed i of the run uses jax.random.split(PRNGKey(seed), num_seeds)[i], or
+    with retrain.methods the split into num_seeds / len(methods) keys, one per seed of a block."""
     total_env_steps: int = 20_000_000
     """Environment steps per seed, including the random-action prefill."""
     episode_length: int = envs.EPISODE_LENGTH

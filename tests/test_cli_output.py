@@ -309,3 +309,19 @@ def test_a_resumed_runs_rows_keep_the_columns_of_its_csv(tmp_path):
     with open(fresh, "w", newline="") as f:
         cli._row_writer(f, None, {"chunk": 1, "seed": 0}).writerow({"chunk": 1, "seed": 0})
     assert fresh.read_text().splitlines() == ["chunk,seed", "1,0"]
+
+
+def test_help_rewraps_the_fields_docstrings():
+    # The docstrings' own (indented) line breaks are not kept: each field's help reaches tyro
+    # as one paragraph, which it wraps to the terminal.
+    import tyro._docstrings as docstrings
+
+    from srlar_jax import cli, config as config_lib
+
+    cli._join_help_lines()
+    cli._join_help_lines()  # idempotent
+    for cls, name, start in ((config_lib.Config, "model", "The task's model"),
+                             (config_lib.Config, "seed", "Base PRNG seed"),
+                             (config_lib.RetrainConfig, "methods", "Several of srlar")):
+        doc = docstrings.get_field_docstring(cls, name, ())
+        assert doc.startswith(start) and "\n" not in doc, (name, doc)
