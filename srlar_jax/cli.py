@@ -198,6 +198,13 @@ def _record_compile_time(cache: str, cfg, seconds: float) -> None:
         pass
 
 
+def _method_means(values, seed_methods, fmt: str) -> str:
+    """"srlar 1.0 / sac 2.0": each method's mean of per-seed `values`, in the order of the
+    methods' blocks."""
+    values, of = np.asarray(values), np.asarray(seed_methods)
+    return " / ".join(f"{m} {format(values[of == m].mean(), fmt)}" for m in dict.fromkeys(seed_methods))
+
+
 def _per_method(cfg) -> str:
     n = cfg.num_seeds // len(cfg.retrain.methods)
     return f"{n} seed" + ("s" if n > 1 else "")
@@ -829,10 +836,8 @@ def _main(argv=None) -> int:
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}
             line = f"[chunk {c + 1}/{cfg.num_chunks}] env steps {_fmt_steps(steps)} | {_fmt_steps(sps)} env steps/s | "
-            if by_method:  # each method's seed mean
-                of = lambda k, f: " / ".join(  # noqa: E731
-                    f"{meth} {format(np.mean(np.asarray(m[k])[np.asarray(seed_methods) == meth]), f)}"
-                    for meth in cfg.retrain.methods)
+            if by_method:
+                of = lambda k, f: _method_means(m[k], seed_methods, f)  # noqa: E731
                 line += f"eval return {of('eval/return', '.1f')} | returned {of('eval/returned_fraction', '.2f')}"
                 if pretrained_return:
                     line += f" | ratio {of('eval/return_ratio_to_pretrained', '.2f')}"
@@ -890,9 +895,8 @@ def _main(argv=None) -> int:
         "git_revision": revision,
     }
     checkpoint.write_json(run_dir / "summary.json", summary)
-    ev = np.asarray(last["eval/return"])
-    score = (" / ".join(f"{meth} {ev[np.asarray(seed_methods) == meth].mean():.1f}"
-                        for meth in cfg.retrain.methods) if by_method else f"{ev.mean():.1f}")
+    score = (_method_means(last["eval/return"], seed_methods, ".1f") if by_method
+             else f"{np.mean(last['eval/return']):.1f}")
     print(f"done in {_fmt_time(summary['total_seconds'])}: eval return {score}, forward velocity "
           f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)
     for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return),

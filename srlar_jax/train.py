@@ -600,10 +600,13 @@ def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=()
     """fn vmapped over seeds (`in_axes`), followed by `then` on the batched result, and
     jitted; on the trainer's mesh with those shardings, the seeds' axis named "seeds" for the
     functions' sharding constraints."""
-    mapped = (jax.vmap(fn, in_axes=in_axes) if trainer.mesh is None
-              else jax.vmap(fn, in_axes=in_axes, spmd_axis_name="seeds"))
-    if then is not None:
-        mapped = (lambda f: lambda *a: then(f(*a)))(mapped)
+    vmapped = (jax.vmap(fn, in_axes=in_axes) if trainer.mesh is None
+               else jax.vmap(fn, in_axes=in_axes, spmd_axis_name="seeds"))
+
+    def mapped(*args):
+        out = vmapped(*args)
+        return out if then is None else then(out)
+
     if trainer.mesh is None:
         return jax.jit(mapped, donate_argnums=donate)
     return jax.jit(mapped, in_shardings=in_shardings, out_shardings=out_shardings,
