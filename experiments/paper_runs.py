@@ -8,7 +8,8 @@
 Jobs, in order, per task: one retraining run per method, each from the task's shipped pi_pre
 (`srlar_jax/assets/pretrained/<model>/<task>`, and `<task>-sero`, SeRO's dropout-trained one,
 for sero). With `--one-program` the methods other than sero are one job
-(`retrain-<task>-srlar-sac...`, `--retrain.methods`), its --num-seeds multiplied by their count. With `--pi-pre train` the pi_pre are trained first instead, all seeds in one program
+(`retrain-<task>-srlar-sac...`, `--retrain.methods`), its --num-seeds multiplied by their
+count. With `--pi-pre train` the pi_pre are trained first instead, all seeds in one program
 (the CLI keeps its best seed): `train-<task>` (the training phase) for the other methods and
 `train-<task>-sero` (`--phase train --retrain.method sero`; left out when sero is not asked
 for) for sero.
@@ -36,11 +37,10 @@ import time
 
 from _results import METHODS
 from srlar_jax import cli
-from srlar_jax.config import SIZES
+from srlar_jax.config import METHOD_SWITCHES, SIZES
 
-
-ONE_PROGRAM = ("srlar", "aux_only", "kl_only", "sac")
-"""The methods `--one-program` runs together (`--retrain.methods`): all but sero."""
+ONE_PROGRAM = tuple(METHOD_SWITCHES)
+"""The methods `--one-program` runs together: those `--retrain.methods` can hold."""
 
 
 def jobs(tasks, methods, pi_pre: str, one_program: bool = False) -> list[dict]:
