@@ -274,6 +274,12 @@ def shipped_dir(env_name: str, method: str = "srlar", model: str = "sero",
     return pathlib.Path(root) / model / (f"{env_name}-sero" if method == "sero" else env_name)
 
 
+def shipped_recovered_dir(env_name: str, model: str = "sero", root=PRETRAINED) -> pathlib.Path:
+    """Where a policy retrained from the OOD spawn is shipped for `env_name` on `model`
+    (`<model>/<env>-recovered`): what a full retraining run reaches, for the CPU demonstration."""
+    return pathlib.Path(root) / model / f"{env_name}-recovered"
+
+
 def pretrained_model(meta: dict) -> str:
     """The env model a pretrained.json's policy was trained on (policies from before the model
     switch were trained on the brax model)."""

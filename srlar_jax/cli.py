@@ -902,7 +902,41 @@ def _main(argv=None) -> int:
     for line in _closing_lines(cfg, run_dir, size_note, bool(pretrained_return),
                                summary["env_steps_per_seed"] if stopped_early else None):
         print("  " + line, flush=True)
+    if size_note.startswith("demo") and cfg.phase == "recover" and jax.process_index() == 0:
+        for line in recovered_lines(cfg, pretrained_return):
+            print("  " + line, flush=True)
     return 0
+
+
+def recovered_lines(cfg, pretrained_return: float | None, episodes: int = 2,
+                    num_steps: int | None = None) -> list[str]:
+    """What a full run reaches, for a CPU demonstration: the retrained policy shipped for the
+    run's env and model, evaluated here from the OOD spawn; [] where none is shipped."""
+    path = checkpoint.shipped_recovered_dir(cfg.env, cfg.model)
+    if not (path / "pretrained.json").exists():
+        return []
+    from srlar_jax import evaluate
+
+    print(f"  what a full run reaches: evaluating the retrained policy shipped in {path.name} "
+          f"from the OOD spawn ({episodes} episodes) ...", flush=True)
+    pol = evaluate.load_pretrained_policy(path, cfg.env)
+    meta = json.loads((path / "pretrained.json").read_text())
+    steps = int(num_steps or pol.episode_length)
+    stats = evaluate.summarize(evaluate.rollout(
+        evaluate.make_env(pol, "recover", steps), pol.sac, pol.policy_params, pol.normalizer,
+        jax.random.PRNGKey(cfg.seed), num_steps=steps, num_episodes=episodes))
+    ret = float(np.mean([s["return"] for s in stats]))
+    back = [s["steps_to_return"] for s in stats if s["returned"]]
+    ratio = f" (ratio {ret / pretrained_return:.2f})" if pretrained_return else ""
+    return [
+        f"{meta.get('method', '?')} retrained on an {meta.get('device_kind', '?')} for "
+        f"{_fmt_steps(meta.get('env_steps', 0))} env steps (the best seed of its run; "
+        f"{meta.get('results', 'docs/results.md')}), evaluated here: eval return {ret:.1f}"
+        f"{ratio} over {steps} steps, back in the training distribution in {len(back)} of "
+        f"{len(stats)} episodes" + (f", after {np.mean(back):.0f} steps" if back else ""),
+        f"watch it: python -m srlar_jax.evaluate --pretrained recovered --env {cfg.env} "
+        f"--model {cfg.model} --video {cfg.env}-recovered.mp4",
+    ]
 
 
 def _closing_lines(cfg, run_dir, size_note: str, ratio: bool,

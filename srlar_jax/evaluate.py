@@ -3,12 +3,14 @@
     python -m srlar_jax.evaluate --run runs/hopper-recover-1 --video hopper.mp4
     python -m srlar_jax.evaluate --run runs/ant-srlar --policy-seed 1 --episodes 8
     python -m srlar_jax.evaluate --pretrained shipped --env walker2d --steps 300 --video w.mp4
+    python -m srlar_jax.evaluate --pretrained recovered --env ant --video ant.mp4
     python -m srlar_jax.evaluate --pretrained runs/h/pretrained --phase train
 
 The policy is a run's final policy (``RUN_DIR/policy``, the SAC state of every seed; seed 0
 unless ``--policy-seed``), its env, episode length and network widths read from
 ``RUN_DIR/config.json``; or a pretrained directory (``params/`` + ``pretrained.json``, as a run
-writes into ``RUN_DIR/pretrained``), or ``shipped``: the policy shipped for ``--env``.
+writes into ``RUN_DIR/pretrained``), or ``shipped``: the policy shipped for ``--env``, or
+``recovered``: the retrained policy shipped for ``--env`` (a full retraining run's result).
 
 Episodes run in the recovery env by default (``--phase recover``: spawned out of distribution,
 reward 0 while OOD) with the deterministic policy, as the trainer's evaluation does. It prints
@@ -173,15 +175,20 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
 def load_pretrained_policy(source, env_name: str | None = None, model: str = "sero"
                            ) -> LoadedPolicy:
     """The policy of a pretrained directory (params/ + pretrained.json) or, for
-    ``source="shipped"``, SAC's one shipped for `env_name` on `model`. The network widths come from
+    ``source="shipped"``, SAC's one shipped for `env_name` on `model` (``"recovered"``: the
+    retrained one shipped for it, `checkpoint.shipped_recovered_dir`). The network widths come from
     pretrained.json's "sac" entry (the defaults if it has none); `env_name` defaults to the
     directory's env and must match it. Raises `EvaluateError` for a missing directory, an env
     that does not match, and networks that do not fit."""
-    if str(source) == "shipped":
+    if str(source) in ("shipped", "recovered"):
         if env_name is None:
-            raise EvaluateError("--pretrained shipped needs --env (one of "
+            raise EvaluateError(f"--pretrained {source} needs --env (one of "
                                 f"{', '.join(envs.TASKS)})")
-        path = checkpoint.shipped_dir(env_name, model=model)
+        path = (checkpoint.shipped_dir(env_name, model=model) if source == "shipped"
+                else checkpoint.shipped_recovered_dir(env_name, model))
+        if source == "recovered" and not path.is_dir():
+            raise EvaluateError(f"no retrained policy is shipped for {env_name!r} on model "
+                                f"{model!r}; shipped: {', '.join(checkpoint.shipped())}")
     else:
         path = pathlib.Path(source)
     if not path.is_dir():
@@ -208,7 +215,8 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
     except checkpoint.CheckpointError as e:
         raise EvaluateError(f"cannot use {path} for env {env_name!r}: {e}") from None
     ret = meta.get("eval/return")
-    note = f", normal-env eval return {ret:.1f}" if isinstance(ret, (int, float)) else ""
+    where = "normal-env" if meta.get("phase", "train") == "train" else "OOD-spawn"
+    note = f", {where} eval return {ret:.1f}" if isinstance(ret, (int, float)) else ""
     return LoadedPolicy(env_name, make_sac(obs_size, action_size, sac_config),
                         jax.tree.map(jnp.asarray, tree["policy_params"]),
                         jax.tree.map(jnp.asarray, tree["normalizer"]),
@@ -467,11 +475,12 @@ def _parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", help="a run directory of `python -m srlar_jax.train` (its policy/)")
     src.add_argument("--pretrained", help='a pretrained directory (params/ + pretrained.json) '
-                                          'or "shipped" (with --env)')
+                                          'or "shipped" / "recovered" (with --env): pi_pre '
+                                          'or the retrained policy shipped for it')
     p.add_argument("--env", choices=envs.TASKS, default=None,
                    help="the env (default: the run's or the pretrained directory's)")
     p.add_argument("--model", choices=envs.MODELS, default="sero",
-                   help="with --pretrained shipped: the env model of the shipped policy "
+                   help="with --pretrained shipped/recovered: the env model of the policy "
                         "(default sero)")
     p.add_argument("--policy-seed", type=int, default=0, help="which seed of the run (default 0)")
     p.add_argument("--phase", choices=envs.PHASES, default="recover",

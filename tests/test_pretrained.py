@@ -1,10 +1,13 @@
 """The shipped training-phase policies load into the default networks and act sensibly."""
 
+import json
+import re
+
 import jax
 import numpy as np
 import pytest
 
-from srlar_jax import checkpoint, envs
+from srlar_jax import checkpoint, cli, config as config_lib, envs, evaluate
 from srlar_jax.sac import SACConfig, make_sac
 
 
@@ -122,3 +125,27 @@ def test_cli_refuses_a_warm_start_that_does_not_fit(tmp_path):
                         "--size", "demo", "--init-from", str(tmp_path), "--run-dir", str(run)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "no pretrained.json" in r.stderr
+
+
+def test_shipped_recovered_ant_turns_over_from_the_flipped_spawn():
+    # The SRL-AR policy retrained on a GPU (sero Ant), which the CPU demonstration shows: its
+    # metadata says what it is, and from the flipped spawn it is back in the training
+    # distribution within 40 steps (21 on the GPU), here through the demonstration's own lines.
+    path = checkpoint.shipped_recovered_dir("ant", "sero")
+    meta = json.loads((path / "pretrained.json").read_text())
+    assert (meta["env"], meta["model"], meta["phase"], meta["method"]) == ("ant", "sero",
+                                                                           "recover", "srlar")
+    assert meta["eval/returned_fraction"] == 1.0
+    lines = cli.recovered_lines(config_lib.preset("ant", "demo", "recover"), 4147.0,
+                                episodes=1, num_steps=40)
+    back = re.search(r"in 1 of 1 episodes, after (\d+) steps", lines[0])
+    assert back and int(back.group(1)) < 40, lines
+    assert "--pretrained recovered --env ant" in lines[1]
+    assert cli.recovered_lines(config_lib.preset("hopper", "demo", "recover"), None) == []
+
+
+def test_recovered_needs_an_env_with_a_retrained_policy():
+    with pytest.raises(evaluate.EvaluateError, match="needs --env"):
+        evaluate.load_pretrained_policy("recovered")
+    with pytest.raises(evaluate.EvaluateError, match="no retrained policy is shipped"):
+        evaluate.load_pretrained_policy("recovered", "hopper")
