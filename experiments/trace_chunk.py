@@ -4,13 +4,17 @@ chunk, its kernels summed by the stage whose named scope launched them.
     python3 experiments/trace_chunk.py --out $OUT/trace.json           # one GPU, bench settings
     python experiments/trace_chunk.py --num-envs 8 --batch 64 --hidden 32 32 --iterations 3 \
         --min-replay-size 64 --max-replay-size 4096 --variants sac --out /tmp/trace.json  # CPU
+    python3 experiments/trace_chunk.py --train-args '--env ant --retrain.methods srlar sac \
+        --num-seeds 10' --out $OUT/trace.json      # the program that train command would run
 
 For each variant (--variants: the training phase's SAC, and SRL-AR retraining from the shipped
 Ant pi_pre with the encoder on every update) and each set of XLA options (--xla-options, JSON
 objects; `{}` is XLA's defaults), it builds our trainer at `bench_throughput.py`'s settings
 (Ant, 2048 envs, batch 4096, 8 updates an iteration, one seed), compiles its training chunk
 (`train.compiled_chunk_parts`, no evaluation) of --iterations iterations, runs it once to warm
-up, times --repeats runs, then runs it once more under `jax.profiler.trace` and reads the trace:
+up, times --repeats runs, then runs it once more under `jax.profiler.trace` and reads the trace.
+With --train-args it traces instead the training chunk that `python -m srlar_jax.train ARGS`
+would build (its env, protocol, methods and seeds), at --iterations iterations:
 
 - device busy time: the union of the intervals in which a kernel (or copy) runs on the GPU,
   against the wall time of the traced call: a busy fraction well below 1 means the GPU waits
@@ -49,6 +53,7 @@ import json
 import os
 import pathlib
 import re
+import shlex
 import shutil
 import statistics
 import sys
@@ -243,17 +248,29 @@ def summarize(evs: list[dict], iterations: int, wall_seconds: float,
     }
 
 
+def train_command_config(train_args: str):
+    """The config `python -m srlar_jax.train TRAIN_ARGS` would run, and a name for it."""
+    from srlar_jax import cli
+
+    cfg = cli.parse(shlex.split(train_args))[0].config
+    return cfg, "+".join(cfg.retrain.methods or (cfg.retrain.method,))
+
+
 def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     from srlar_jax import cli, train as train_lib
 
-    bargs = bench.parse_args([
-        "--out", "unused", "--sac-num-envs", str(args.num_envs), "--sac-batch", str(args.batch),
-        "--grad-updates", str(args.grad_updates), "--min-replay-size", str(args.min_replay_size),
-        "--max-replay-size", str(args.max_replay_size), "--num-evals", "2",
-        "--hidden", *map(str, args.hidden)])
-    cfg = bench.our_config(bargs, 1, method, 1)
+    if args.train_args:
+        cfg, method = train_command_config(args.train_args)
+    else:
+        bargs = bench.parse_args([
+            "--out", "unused", "--sac-num-envs", str(args.num_envs), "--sac-batch",
+            str(args.batch), "--grad-updates", str(args.grad_updates), "--min-replay-size",
+            str(args.min_replay_size), "--max-replay-size", str(args.max_replay_size),
+            "--num-evals", "2", "--hidden", *map(str, args.hidden)])
+        cfg = bench.our_config(bargs, 1, method, 1)
     spi = cfg.steps_per_iteration
-    cfg = dataclasses.replace(cfg, total_env_steps=(cfg.prefill_iterations + args.iterations) * spi)
+    cfg = dataclasses.replace(cfg, num_evals=1,
+                              total_env_steps=(cfg.prefill_iterations + args.iterations) * spi)
     assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
     initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
@@ -301,7 +318,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     st = trace.get("lines", {}).get("streams", {})
     bench.log(f"  {method} {xla or 'defaults'}: {1e3 * med / args.iterations:.2f} ms an "
               f"iteration untraced ({cfg.steps_per_iteration * args.iterations / med:,.0f} env "
-              f"steps/s), traced {1e3 * traced / args.iterations:.2f}; device busy "
+              f"steps/s a seed, {cfg.num_seeds} seed(s)), traced {1e3 * traced / args.iterations:.2f}; device busy "
               f"{st.get('busy_ms_per_iteration', float('nan')):.2f} ms, "
               f"{st.get('events_per_iteration', float('nan')):.0f} kernels an iteration; "
               f"lines {trace.get('device_threads')}")
@@ -317,6 +334,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
             bench.log(f"      {sc:24s} {w['ms_per_iteration']:7.3f} ms {w['share']:6.1%} "
                       f"{w['events_per_iteration']:7.1f} events")
     return {"method": method, "xla_options": xla, "num_envs": cfg.num_envs,
+            "num_seeds": cfg.num_seeds, "train_args": args.train_args,
             "batch_size": cfg.batch_size, "grad_updates_per_iteration":
             cfg.grad_updates_per_iteration, "iterations": args.iterations,
             "init_seconds": t1 - t0, "compile_seconds": t2 - t1, "prefill_seconds": t3 - t2,
@@ -340,6 +358,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-replay-size", type=int, default=4_000_000)
     p.add_argument("--iterations", type=int, default=20, help="Iterations of the traced chunk.")
     p.add_argument("--repeats", type=int, default=3, help="Untraced timed chunks.")
+    p.add_argument("--train-args", metavar="ARGS",
+                   help="Trace the chunk of `python -m srlar_jax.train ARGS` (one string) instead "
+                        "of the bench settings (--variants, sizes and replay sizes unused).")
     p.add_argument("--keep-trace", metavar="DIR",
                    help="Copy each perfetto trace (under 15 MiB) into this folder.")
     args = p.parse_args(argv)
@@ -348,7 +369,7 @@ def main(argv=None) -> int:
               "platform": dev.platform, "versions": bench.package_versions(),
               "args": vars(args), "rows": []}
     for i, xla in enumerate(args.xla_options):
-        for method in args.variants:
+        for method in (["train_args"] if args.train_args else args.variants):
             try:
                 result["rows"].append(trace_variant(args, method, xla, i))
             except Exception as e:  # keep the other rows

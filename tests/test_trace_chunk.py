@@ -193,3 +193,15 @@ def test_hlo_scopes_on_a_program_xla_compiled_here():
         scopes = trace_chunk.hlo_scopes(t)
         placed = {scopes.get(n) for n in fusions} - {None}
         assert placed == {"sac_update", "collect"}, (placed, fusions)
+
+
+def test_train_args_give_the_config_that_train_command_runs():
+    # --train-args: the traced config is the CLI's own parse of the command, methods and seeds
+    # included, and the row is named by its methods.
+    cfg, name = trace_chunk.train_command_config(
+        "--env hopper --size demo --retrain.methods srlar sac --num-seeds 4 --num-envs 4")
+    assert (cfg.env, cfg.num_seeds, cfg.num_envs, cfg.retrain.methods) == ("hopper", 4, 4,
+                                                                          ("srlar", "sac"))
+    assert name == "srlar+sac"
+    cfg, name = trace_chunk.train_command_config("--env ant --size full --retrain.method sero")
+    assert name == "sero" and cfg.num_envs == 16 and cfg.grad_updates_per_iteration == 16
