@@ -119,8 +119,8 @@ def git_revision(run: res.Run) -> str:
 def runs_table(groups: dict[tuple[str, str], Group]) -> list[str]:
     """One row per run directory, grouped: what ran where, for how long, at which revision."""
     lines = _header(["Task", "Method", "Run dir", "Seeds", "Env steps per seed (last eval)",
-                     "Card", "Chunk seconds (sum)", "Total seconds (summary.json)",
-                     "Env steps/s (all seeds)", "Stopped by time limit", "Git revision"])
+                     "Card", "Chunk seconds (sum)", "Last call's seconds (summary.json)",
+                     "Env steps/s (all seeds of its program)", "Stopped by time limit", "Git revision"])
     for (task, m), g in sorted(groups.items(), key=lambda kv: (
             TASKS.index(kv[0][0]) if kv[0][0] in TASKS else len(TASKS), METHODS.index(kv[0][1]))):
         for run in g.runs:

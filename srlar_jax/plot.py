@@ -176,9 +176,14 @@ def _run_title(run_dir: pathlib.Path) -> tuple[str, str | None]:
     except (OSError, ValueError, KeyError, TypeError):
         return run_dir.name, None
     phase = cfg.get("phase")
-    method = (cfg.get("retrain") or {}).get("method") if phase == "recover" else None
-    parts = [str(cfg.get("env", "?")), f"phase {phase}"] + ([f"method {method}"] if method else [])
-    parts.append(f"{cfg.get('num_seeds', '?')} seed(s)")
+    retrain = cfg.get("retrain") or {}
+    methods = retrain.get("methods") if phase == "recover" else None
+    method = retrain.get("method") if phase == "recover" else None
+    parts = [str(cfg.get("env", "?")), f"phase {phase}"]
+    if methods and isinstance(cfg.get("num_seeds"), int):
+        parts += [f"methods {', '.join(methods)}", f"{cfg['num_seeds'] // len(methods)} seed(s) each"]
+    else:
+        parts += ([f"method {method}"] if method else []) + [f"{cfg.get('num_seeds', '?')} seed(s)"]
     return f"{run_dir.name}: " + " / ".join(parts), phase
 
 

@@ -340,3 +340,17 @@ def test_plot_of_a_run_of_several_methods_draws_each_methods_seed_mean(tmp_path)
     means = {ln.get_label(): ln.get_ydata() for ln in ax.get_lines() if ln.get_label() in ("srlar", "sac")}
     np.testing.assert_allclose(means["srlar"], [1000, 2000, 3000])
     np.testing.assert_allclose(means["sac"], [0, 0, 0])
+
+
+def test_plot_title_names_each_method_of_a_methods_run(tmp_path):
+    from srlar_jax import plot
+
+    def title(retrain, num_seeds):
+        (tmp_path / "config.json").write_text(json.dumps({"config": {
+            "env": "ant", "phase": "recover", "num_seeds": num_seeds, "retrain": retrain}}))
+        return plot._run_title(tmp_path)[0]
+
+    assert title({"method": "srlar", "methods": ["srlar", "sac"]}, 10).endswith(
+        "ant / phase recover / methods srlar, sac / 5 seed(s) each")
+    assert title({"method": "sero", "methods": []}, 5).endswith(
+        "ant / phase recover / method sero / 5 seed(s)")
