@@ -5,6 +5,8 @@
 # on that machine). Each call stops itself after TIME_LIMIT s; results go under $OUT.
 #   METHODS="sero sac" experiments/paper_phase.sh PHASE ENV [TIME_LIMIT] [EXTRA CLI ARGS...]
 #   PHASE: train (pi_pre) or recover (retraining from the shipped pi_pre)
+# A policy archive over PART_SIZE (split's size, default 15M: $OUT takes files of up to 16 MiB)
+# comes back as PHASE-METHOD-policy.tgz.part00, part01, ...: `cat` them back into one .tgz.
 set -u
 phase=${1:?train or recover}; env=${2:?task}; limit=${3:-480}; shift 3 2>/dev/null || shift $#
 out=${OUT:-/tmp/out}; mkdir -p "$out"
@@ -24,6 +26,11 @@ for method in $methods; do
   # pretrained/: the best seed's networks (pi_pre, or the retrained policy); policy/: every
   # seed's SAC state, in a file of its own (a few MB) so that the metrics come back regardless.
   tar czf "$out/$phase-$method.tgz" -C "$dir" config.json metrics.csv summary.json pretrained 2>/dev/null
-  tar czf "$out/$phase-$method-policy.tgz" -C "$dir" policy 2>/dev/null
+  policy="$out/$phase-$method-policy.tgz"
+  tar czf "$policy" -C "$dir" policy 2>/dev/null
+  part=${PART_SIZE:-15M}
+  if [ -f "$policy" ] && [ "$(stat -c %s "$policy")" -gt "$(numfmt --from=iec "$part")" ]; then
+    rm -f "$policy".part*; split -b "$part" -d "$policy" "$policy.part" && rm "$policy"
+  fi
   tail -3 "$out/$phase-$method.log"
 done

@@ -277,8 +277,16 @@ def test_paper_phase_packs_each_runs_results_and_resumes_a_started_run(tmp_path)
         policy = subprocess.run(["tar", "tzf", str(out / f"recover-{method}-policy.tgz")],
                                 capture_output=True, text=True).stdout.split()
         assert "policy/a" in policy
+    # A policy archive too big for $OUT comes back in parts that join into the archive.
+    env["PART_SIZE"] = "64"
     phase()
     assert "--resume runs/paper-ant-recover-sero" in (out / "recover-sero.log").read_text()
+    parts = sorted(out.glob("recover-sac-policy.tgz.part*"))
+    assert len(parts) >= 2 and not (out / "recover-sac-policy.tgz").exists()
+    assert all(p.stat().st_size <= 64 for p in parts)
+    joined = b"".join(p.read_bytes() for p in parts)
+    listing = subprocess.run(["tar", "tz"], input=joined, capture_output=True).stdout.split()
+    assert b"policy/a" in listing
 
 
 def test_paper_runs_one_program_runs_the_sac_based_methods_as_one_job(tmp_path, monkeypatch):
