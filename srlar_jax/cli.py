@@ -925,15 +925,16 @@ def recovered_lines(cfg, pretrained_return: float | None, episodes: int = 2,
     stats = evaluate.summarize(evaluate.rollout(
         evaluate.make_env(pol, "recover", steps), pol.sac, pol.policy_params, pol.normalizer,
         jax.random.PRNGKey(cfg.seed), num_steps=steps, num_episodes=episodes))
-    ret = float(np.mean([s["return"] for s in stats]))
-    back = [s["steps_to_return"] for s in stats if s["returned"]]
+    m = evaluate.mean_over_episodes(stats)
+    ret = m["return"]
     ratio = f" (ratio {ret / pretrained_return:.2f})" if pretrained_return else ""
     return [
         f"{meta.get('method', '?')} retrained on an {meta.get('device_kind', '?')} for "
         f"{_fmt_steps(meta.get('env_steps', 0))} env steps (the best seed of its run; "
         f"{meta.get('results', 'docs/results.md')}), evaluated here: eval return {ret:.1f}"
-        f"{ratio} over {steps} steps, back in the training distribution in {len(back)} of "
-        f"{len(stats)} episodes" + (f", after {np.mean(back):.0f} steps" if back else ""),
+        f"{ratio} over {steps} steps, back in the training distribution in {m['num_returned']} of "
+        f"{len(stats)} episodes"
+        + (f", after {m['steps_to_return']:.0f} steps" if m["num_returned"] else ""),
         f"watch it: python -m srlar_jax.evaluate --pretrained recovered --env {cfg.env} "
         f"--model {cfg.model} --video {cfg.env}-recovered.mp4",
     ]

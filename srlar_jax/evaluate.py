@@ -315,6 +315,15 @@ def summarize(traj: Rollout) -> list[dict]:
     return out
 
 
+def mean_over_episodes(stats: list[dict]) -> dict:
+    """`summarize`'s episodes together: the mean and std of "return", "num_returned" (episodes
+    that returned) and "steps_to_return" (their mean over those; None if none returned)."""
+    returns = [s["return"] for s in stats]
+    back = [s["steps_to_return"] for s in stats if s["returned"]]
+    return {"return": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "num_returned": len(back), "steps_to_return": float(np.mean(back)) if back else None}
+
+
 def episode_qpos(traj: Rollout, episode: int = 0) -> np.ndarray:
     """(L+1, nq): the joint positions of episode `episode` from its reset state through its
     last step (L = its length)."""
@@ -560,11 +569,11 @@ def _main(args) -> int:
         print(f"episode {i}: return {s['return']:.1f}{zeroed}, task-reward return "
               f"{s['true_return']:.1f}, length {s['length']}, {back}", flush=True)
     if len(stats) > 1:
-        back = [s["steps_to_return"] for s in stats if s["returned"]]
-        print(f"mean over {len(stats)} episodes: return {np.mean([s['return'] for s in stats]):.1f}"
-              f" +- {np.std([s['return'] for s in stats]):.1f}, returned fraction "
-              f"{len(back) / len(stats):.2f}"
-              + (f", steps to return {np.mean(back):.0f}" if back else ""), flush=True)
+        m = mean_over_episodes(stats)
+        print(f"mean over {len(stats)} episodes: return {m['return']:.1f} +- "
+              f"{m['return_std']:.1f}, returned fraction {m['num_returned'] / len(stats):.2f}"
+              + (f", steps to return {m['steps_to_return']:.0f}" if m["num_returned"] else ""),
+              flush=True)
     if args.video is not None:
         frames = render_frames(env.mj_model, episode_qpos(traj, 0), width=args.width,
                                height=args.height)

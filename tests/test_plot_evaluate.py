@@ -354,3 +354,15 @@ def test_plot_title_names_each_method_of_a_methods_run(tmp_path):
         "ant / phase recover / methods srlar, sac / 5 seed(s) each")
     assert title({"method": "sero", "methods": []}, 5).endswith(
         "ant / phase recover / method sero / 5 seed(s)")
+
+
+def test_mean_over_episodes_counts_only_the_episodes_that_returned():
+    from srlar_jax import evaluate
+
+    stats = [{"return": 10.0, "returned": True, "steps_to_return": 20},
+             {"return": 0.0, "returned": False, "steps_to_return": None},
+             {"return": 50.0, "returned": True, "steps_to_return": 40}]
+    m = evaluate.mean_over_episodes(stats)
+    assert m["return"] == 20.0 and np.isclose(m["return_std"], np.std([10.0, 0.0, 50.0]))
+    assert m["num_returned"] == 2 and m["steps_to_return"] == 30.0
+    assert evaluate.mean_over_episodes(stats[1:2])["steps_to_return"] is None
