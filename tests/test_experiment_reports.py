@@ -257,3 +257,27 @@ def test_a_run_of_several_methods_is_grouped_by_each_seeds_method(tmp_path):
     # The program's throughput, all 6 seeds: 500 env steps a chunk over CHUNK_SECONDS.
     (srlar,) = groups[("ant", "srlar")].runs
     assert _results.env_steps_per_second(srlar) == pytest.approx(6 * 500 / CHUNK_SECONDS)
+
+
+def test_compare_by_updates_counts_updates_and_splits_method_blocks(tmp_path):
+    import compare_by_updates
+
+    rng = np.random.default_rng(3)
+    returns = np.round(rng.uniform(0, 3000, size=(4, 3)), 3)
+    run = write_run(tmp_path / "two-methods", "ant", "srlar", returns, np.ones((4, 3)))
+    meta = json.loads((run / "config.json").read_text())
+    meta["config"].update(num_envs=4, grad_updates_per_iteration=2, min_replay_size=998,
+                          retrain={"method": "srlar", "methods": ["srlar", "sac"]})
+    (run / "config.json").write_text(json.dumps(meta))
+    got = compare_by_updates.rows(_results.load_run(run))
+    assert [(r["method"], r["env_steps"]) for r in got] == [
+        (m, s) for m in ("sac", "srlar") for s in env_steps(3)]
+    for r in got:
+        # warm-up: ceil(998 / 4) = 250 iterations of 4 env steps, no updates; then 2 an iteration
+        assert r["updates"] == (r["env_steps"] - 1000) // 4 * 2
+        block = slice(0, 2) if r["method"] == "srlar" else slice(2, 4)
+        c = env_steps(3).index(r["env_steps"])
+        assert r["ratio"] == pytest.approx(np.mean(returns[block, c]) / PRETRAINED_RETURN)
+        assert r["above_half"] == int(np.sum(returns[block, c] / PRETRAINED_RETURN > 0.5))
+    text = compare_by_updates.table(got)
+    assert text.count("\n") == 2 + len(got) and "| SRL-AR | 4 envs x 2 updates | 0.2k |" in text
