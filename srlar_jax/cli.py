@@ -460,8 +460,8 @@ def parse(argv=None, pre=None) -> tuple[Args, str]:
     _join_help_lines()
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = pre or _pre_parse(argv)
-    if pre.env not in envs.TASKS:
-        raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.TASKS)}")
+    if pre.env not in envs.known_envs():
+        raise UsageError(f"unknown env {pre.env!r}; known envs: {', '.join(envs.known_envs())}")
     if pre.size not in ("auto", *config_lib.SIZES):
         raise UsageError(f"--size must be auto, full or demo, got {pre.size!r}")
     if pre.protocol not in config_lib.PROTOCOLS:

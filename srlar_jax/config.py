@@ -55,7 +55,7 @@ class SeroConfig:
 
 # c_aux, c_consol per task, from the official scripts (c_env = 1 everywhere).
 SERO_COEFS = {"halfcheetah": (3.0, 0.5), "hopper": (0.5, 0.5), "walker2d": (1.0, 0.3),
-              "ant": (1.0, 0.1)}
+              "ant": (1.0, 0.1), "probe": (1.0, 0.1)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,6 +419,8 @@ _FULL = {
                    grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
     "walker2d": dict(num_envs=2048, total_env_steps=30_000_000, batch_size=4096,
                      grad_updates_per_iteration=8, buffer_size=4_000_000, min_replay_size=65_536),
+    "probe": dict(num_envs=256, total_env_steps=1_000_000, batch_size=1024,
+                  grad_updates_per_iteration=8, buffer_size=1_000_000, min_replay_size=8192),
 }
 
 # The planar walkers' training phase under the fast protocol: one gradient update per 4 env
@@ -491,7 +493,7 @@ def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str =
             fields.update(_RECOVER_FULL if size == "full" else _RECOVER_DEMO)
         elif size == "full":
             fields.update(_TRAIN_FULL.get(env, {}))
-        model = "brax"
+        model = "brax" if "brax" in envs.models(env) else envs.default_model(env)
         if method != "sero":  # pi_pre's critic and temperature, as SeRO's own retraining does not
             retrain_fields = dict(load_critic=True, reset_temperature=False)
     aux, consol = SERO_COEFS[env]

@@ -16,6 +16,9 @@ SeRO's resets and spawns; ``"brax"`` is the project's faster model, Brax's files
 body geom colliding with the floor (``assets/*.xml``), Euler integration and few solver
 iterations. In both, a flipped body rests on the floor instead of falling through it.
 
+`"probe"` (model ``"point"``) is no locomotion task: a body on a line that tips over, in plain
+JAX, on the same phase rules; the trainer's tests run on it because it compiles in seconds.
+
 The env does *not* reset itself: `step` reports ``info["termination"]`` and
 ``info["truncation"]`` (the time limit) separately and ``done`` = either; the trainer resets
 finished envs after it has stored the true next observation.
@@ -23,6 +26,7 @@ finished envs after it has stored the true next observation.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import pathlib
 import typing
@@ -108,7 +112,54 @@ def _wrap_angle(a):
 # The env.
 
 
-class RecoveryEnv(PipelineEnv):
+class _RecoveryRules:
+    """The two phases' rules (DESIGN.md, "Environments") over a task's physics: a subclass
+    gives `pipeline_init(q, qd)`, `pipeline_step(state, action)` (states with `q` and `qd`),
+    `normal_reset`, `recovery_reset`, `is_ood`, `task_reward`, `observe`, `phase` and
+    `episode_length`."""
+
+    @property
+    def observation_size(self) -> int:
+        """Observation length, from the shapes of a traced reset (Brax's property runs a reset
+        eagerly, op by op, which is slow with MJX)."""
+        if not hasattr(self, "_obs_size"):
+            self._obs_size = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+        return self._obs_size
+
+    def reset(self, rng: jax.Array) -> State:
+        q, qd = (self.normal_reset if self.phase == "train" else self.recovery_reset)(rng)
+        ps = self.pipeline_init(q, qd)
+        ood = self.is_ood(ps).astype(jnp.float32)
+        zero = jnp.zeros(())
+        info = {"steps": zero, "truncation": zero, "termination": zero, "returned": 1.0 - ood}
+        metrics = {"true_reward": zero, "ood": ood, "forward_velocity": zero}
+        return State(ps, self.observe(ps), zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ps0 = state.pipeline_state
+        ps = self.pipeline_step(ps0, action)
+        true_reward, velocity = self.task_reward(ps0, ps, action)
+        finite = jnp.all(jnp.isfinite(ps.q)) & jnp.all(jnp.isfinite(ps.qd))
+        ood = self.is_ood(ps) | ~finite
+        returned_before = state.info["returned"] > 0
+        if self.phase == "train":
+            terminated, reward = ood, true_reward
+        else:
+            terminated = (ood & returned_before) | ~finite
+            reward = jnp.where(ood, 0.0, true_reward)
+        steps = state.info["steps"] + 1
+        truncated = (steps >= self.episode_length) & ~terminated
+        f32 = lambda x: x.astype(jnp.float32)
+        info = {**state.info, "steps": steps, "truncation": f32(truncated),
+                "termination": f32(terminated), "returned": f32(returned_before | ~ood)}
+        metrics = {**state.metrics, "true_reward": jnp.nan_to_num(true_reward),
+                   "ood": f32(ood), "forward_velocity": jnp.nan_to_num(velocity)}
+        return state.replace(pipeline_state=ps, obs=jnp.nan_to_num(self.observe(ps)),
+                             reward=jnp.nan_to_num(reward), done=f32(terminated | truncated),
+                             metrics=metrics, info=info)
+
+
+class RecoveryEnv(_RecoveryRules, PipelineEnv):
     """A locomotion task with an OOD predicate, a training phase and a recovery phase.
 
     Subclasses define the model file, the task reward, the observation, the predicate of the
@@ -207,14 +258,6 @@ class RecoveryEnv(PipelineEnv):
             jits[name] = jax.jit(functools.partial(getattr(PipelineEnv, name), self))
         return jits[name]
 
-    @property
-    def observation_size(self) -> int:
-        """Observation length, from the shapes of a traced reset (Brax's property runs a reset
-        eagerly, op by op, which is slow with MJX)."""
-        if not hasattr(self, "_obs_size"):
-            self._obs_size = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1]
-        return self._obs_size
-
     def forward_velocity(self, ps0, ps):
         return (ps.x.pos[0, 0] - ps0.x.pos[0, 0]) / self.dt
 
@@ -222,38 +265,6 @@ class RecoveryEnv(PipelineEnv):
         """Height of the lowest body point above the floor (negative: below it)."""
         return lowest_point(ps.geom_xpos, ps.geom_xmat, jnp.asarray(self.mj_model.geom_type),
                             jnp.asarray(self.mj_model.geom_size), jnp.asarray(self._floor))
-
-    def reset(self, rng: jax.Array) -> State:
-        q, qd = (self.normal_reset if self.phase == "train" else self.recovery_reset)(rng)
-        ps = self.pipeline_init(q, qd)
-        ood = self.is_ood(ps).astype(jnp.float32)
-        zero = jnp.zeros(())
-        info = {"steps": zero, "truncation": zero, "termination": zero, "returned": 1.0 - ood}
-        metrics = {"true_reward": zero, "ood": ood, "forward_velocity": zero}
-        return State(ps, self.observe(ps), zero, zero, metrics, info)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        ps0 = state.pipeline_state
-        ps = self.pipeline_step(ps0, action)
-        true_reward, velocity = self.task_reward(ps0, ps, action)
-        finite = jnp.all(jnp.isfinite(ps.q)) & jnp.all(jnp.isfinite(ps.qd))
-        ood = self.is_ood(ps) | ~finite
-        returned_before = state.info["returned"] > 0
-        if self.phase == "train":
-            terminated, reward = ood, true_reward
-        else:
-            terminated = (ood & returned_before) | ~finite
-            reward = jnp.where(ood, 0.0, true_reward)
-        steps = state.info["steps"] + 1
-        truncated = (steps >= self.episode_length) & ~terminated
-        f32 = lambda x: x.astype(jnp.float32)
-        info = {**state.info, "steps": steps, "truncation": f32(truncated),
-                "termination": f32(terminated), "returned": f32(returned_before | ~ood)}
-        metrics = {**state.metrics, "true_reward": jnp.nan_to_num(true_reward),
-                   "ood": f32(ood), "forward_velocity": jnp.nan_to_num(velocity)}
-        return state.replace(pipeline_state=ps, obs=jnp.nan_to_num(self.observe(ps)),
-                             reward=jnp.nan_to_num(reward), done=f32(terminated | truncated),
-                             metrics=metrics, info=info)
 
 
 def _uniform(rng, shape, scale):
@@ -524,12 +535,75 @@ class Walker2dSero(_PlanarSero, Walker2d):
         _set_joint_ranges(spec, self.thigh_ranges)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class ProbeState:
+    """The probe task's physics state: q = (x, theta), qd = their velocities."""
+
+    q: jax.Array
+    qd: jax.Array
+
+
+class Probe(_RecoveryRules):
+    """A probe task without MuJoCo, for tests of the trainer (it compiles in seconds): a body
+    on a line with a tilt theta in a double well (-k sin 2 theta: upright at 0, flipped at pi,
+    stable both). Action 0 pushes it forward while upright (cos theta > 0), action 1 is a
+    torque strong enough to cross the well's barrier. Reward = forward velocity + 1 -
+    0.5 |a|^2; OOD: cos theta < 0.5; recovery spawn: flipped (theta = pi), at rest."""
+
+    model_name = "point"
+    dt = 0.05
+    action_size = 2
+    well = 2.0  # k: the torque needed to cross the barrier at theta = pi / 2
+    torque = 4.0
+    push = 4.0
+    damping = 1.0
+    reset_noise = 0.1
+
+    def __init__(self, phase: str = "train", episode_length: int = EPISODE_LENGTH):
+        if phase not in PHASES:
+            raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self.phase, self.episode_length = phase, int(episode_length)
+
+    def pipeline_init(self, q, qd) -> ProbeState:
+        return ProbeState(jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32))
+
+    def pipeline_step(self, ps: ProbeState, action) -> ProbeState:
+        a = jnp.clip(action, -1.0, 1.0)
+        upright = jnp.maximum(jnp.cos(ps.q[1]), 0.0)
+        acc = jnp.stack([self.push * a[0] * upright,
+                         self.torque * a[1] - self.well * jnp.sin(2.0 * ps.q[1])])
+        qd = ps.qd + self.dt * (acc - self.damping * ps.qd)
+        return ProbeState(ps.q + self.dt * qd, qd)
+
+    def normal_reset(self, rng):
+        r1, r2 = jax.random.split(rng)
+        return (_uniform(r1, (2,), self.reset_noise),
+                self.reset_noise * jax.random.normal(r2, (2,)))
+
+    def recovery_reset(self, rng):
+        return jnp.array([0.0, jnp.pi]), jnp.zeros(2)
+
+    def is_ood(self, ps):
+        return jnp.cos(ps.q[1]) < 0.5
+
+    def task_reward(self, ps0, ps, action):
+        v = (ps.q[0] - ps0.q[0]) / self.dt
+        return v + 1.0 - 0.5 * jnp.sum(action**2), v
+
+    def observe(self, ps):
+        return jnp.concatenate([jnp.cos(ps.q[1:]), jnp.sin(ps.q[1:]), ps.qd])
+
+
 # name -> model -> class
 _REGISTRY: dict[str, dict[str, Callable[..., RecoveryEnv]]] = {
     "ant": {"sero": AntSero, "brax": Ant},
     "halfcheetah": {"sero": HalfCheetahSero, "brax": HalfCheetah},
     "hopper": {"sero": HopperSero, "brax": Hopper},
-    "walker2d": {"sero": Walker2dSero, "brax": Walker2d}}
+    "walker2d": {"sero": Walker2dSero, "brax": Walker2d},
+    "probe": {"point": Probe}}
 
 
 def known_envs() -> tuple[str, ...]:

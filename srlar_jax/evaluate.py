@@ -134,9 +134,9 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
             "pretrained directory with --pretrained")
     run_env = cfg.get("env")
     env_name = env_name or run_env
-    if env_name not in envs.TASKS:
+    if env_name not in envs.known_envs():
         raise EvaluateError(f"unknown env {env_name!r} (config.json of {run_dir}); known envs: "
-                            f"{', '.join(envs.TASKS)}")
+                            f"{', '.join(envs.known_envs())}")
     method = (cfg.get("retrain") or {}).get("method", "srlar")
     model = cfg.get("model", "brax")  # runs from before the model switch ran on brax
     dropout = _sero_dropout(cfg.get("retrain")) if method == "sero" else 0.0
@@ -183,7 +183,7 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
     if str(source) in ("shipped", "recovered"):
         if env_name is None:
             raise EvaluateError(f"--pretrained {source} needs --env (one of "
-                                f"{', '.join(envs.TASKS)})")
+                                f"{', '.join(envs.known_envs())})")
         path = (checkpoint.shipped_dir(env_name, model=model) if source == "shipped"
                 else checkpoint.shipped_recovered_dir(env_name, model))
         if source == "recovered" and not path.is_dir():
@@ -201,9 +201,9 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
     except (OSError, ValueError) as e:
         raise EvaluateError(f"cannot read {path / 'pretrained.json'}: {e!r}") from None
     env_name = env_name or meta.get("env")
-    if env_name not in envs.TASKS:
+    if env_name not in envs.known_envs():
         raise EvaluateError(f"unknown env {env_name!r} (of {path}); known envs: "
-                            f"{', '.join(envs.TASKS)}")
+                            f"{', '.join(envs.known_envs())}")
     method = meta.get("method", "srlar")
     model = checkpoint.pretrained_model(meta)
     sac_config = sac_config_from_dict(meta.get("sac"),
@@ -486,7 +486,7 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--pretrained", help='a pretrained directory (params/ + pretrained.json) '
                                           'or "shipped" / "recovered" (with --env): pi_pre '
                                           'or the retrained policy shipped for it')
-    p.add_argument("--env", choices=envs.TASKS, default=None,
+    p.add_argument("--env", choices=envs.known_envs(), default=None,
                    help="the env (default: the run's or the pretrained directory's)")
     p.add_argument("--model", choices=envs.MODELS, default="sero",
                    help="with --pretrained shipped/recovered: the env model of the policy "

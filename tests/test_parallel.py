@@ -13,7 +13,7 @@ from srlar_jax import config as config_lib
 
 FOUR = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
         "PYTHONUNBUFFERED": "1"}
-TINY = ["--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "8",
+TINY = ["--env", "probe", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "8",
         "--total-env-steps", "600", "--min-replay-size", "64", "--num-evals", "3",
         "--episode-length", "30", "--num-eval-envs", "4", "--batch-size", "32",
         "--buffer-size", "4000"]
@@ -76,7 +76,7 @@ def test_sharded_gradient_step_equals_one_device_and_replicas_stay_identical():
             lambda a, b: float(jnp.max(jnp.abs(a - b))), state.q_params, one.q_params)))
 
         # 2. A trainer over a (seeds 2) x (data 2) mesh: two chunks, one trace, replicas equal.
-        cfg = C.preset("hopper", "demo", "train", num_envs=8, total_env_steps=600, batch_size=32,
+        cfg = C.preset("probe", "demo", "train", num_envs=8, total_env_steps=600, batch_size=32,
                        buffer_size=4000, min_replay_size=64, num_evals=3, num_eval_envs=4,
                        num_seeds=2, episode_length=30, devices=4, seed_devices=2, protocol="fast")
         trainer = train.make_trainer(cfg, mesh=parallel.make_mesh(cfg))

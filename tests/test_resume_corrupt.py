@@ -16,7 +16,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # Three chunks of 200 env steps: the run is killed once its first checkpoint is written.
-RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--model", "brax",
+RUN = ["--env", "probe", "--phase", "train", "--size", "demo", "--model", "point",
        "--protocol", "fast", "--num-envs", "4", "--min-replay-size", "64",
        "--episode-length", "30", "--num-eval-envs", "2", "--batch-size", "32",
        "--total-env-steps", "600", "--num-evals", "3"]

@@ -17,14 +17,14 @@ SAC_TINY = SACConfig(policy_hidden=(16,), critic_hidden=(16,))
 
 def _tiny(method):
     return config_lib.Config(
-        env="hopper", phase="recover", num_envs=4, num_seeds=1, total_env_steps=4 * 2 * 16 + 64,
+        env="probe", phase="recover", num_envs=4, num_seeds=1, total_env_steps=4 * 2 * 16 + 64,
         episode_length=40, unroll_length=2, grad_updates_per_iteration=2, batch_size=32,
         buffer_size=512, min_replay_size=64, num_evals=2, num_eval_envs=2, sac=SAC_TINY,
         retrain=config_lib.RetrainConfig(method=method, num_bins=4, num_positive_bins=1,
                                          anchors_per_bin=4, embed_dim=8, encoder_hidden=(16,),
                                          discriminator_hidden=(8,), anchor_envs=4,
                                          anchor_steps=16, load_critic=method != "sero",
-                                         reset_temperature=method == "sero"), model="brax")
+                                         reset_temperature=method == "sero"), model="point")
 
 
 def _pi_pre(cfg):
@@ -378,7 +378,7 @@ def test_labels_bootstrap_zero_or_the_critic_at_ood_next_states(label_ood_value,
 
 
 def test_the_prefill_is_stored_with_its_labels():
-    # The trainer's init labels the prefill before storing it. The tiny hopper stays down, so
+    # The trainer's init labels the prefill before storing it. The probe stays flipped, so
     # with label_ood_value "zero" its labels may all be 0; with "critic" pi_pre's value gives
     # every row a label, which shows the labels reach the buffer.
     cfg, _, _ = _srlar_parts(label_ood_value="critic")

@@ -128,11 +128,11 @@ def test_sero_config_is_validated_and_preset_per_task():
 
 def test_training_phase_records_the_variance_map_and_retraining_needs_it():
     cfg = config_lib.Config(
-        env="hopper", phase="train", num_envs=4, total_env_steps=4 * 2 * 8 + 32,
+        env="probe", phase="train", num_envs=4, total_env_steps=4 * 2 * 8 + 32,
         episode_length=30, unroll_length=2, grad_updates_per_iteration=1, batch_size=16,
         buffer_size=256, min_replay_size=32, num_evals=1, num_eval_envs=2,
         sac=SACConfig(policy_hidden=(16, 16), critic_hidden=(16,)),
-        retrain=config_lib.RetrainConfig(method="sero", sero=SeroConfig(num_passes=8)), model="brax")
+        retrain=config_lib.RetrainConfig(method="sero", sero=SeroConfig(num_passes=8)), model="point")
     # The prefill (random actions, fresh networks, an unsettled normaliser) leaves m_j alone.
     prefilled = jax.device_get(jax.jit(train.make_trainer(cfg).init)(jax.random.PRNGKey(0)))
     np.testing.assert_array_equal(prefilled.sero.variance_max,

@@ -10,10 +10,10 @@ from srlar_jax import config as config_lib, train
 from srlar_jax.sac import SACConfig
 
 TINY = config_lib.Config(
-    env="hopper", phase="train", num_envs=4, num_seeds=2, total_env_steps=4 * 2 * 24 + 64,
+    env="probe", phase="train", num_envs=4, num_seeds=2, total_env_steps=4 * 2 * 24 + 64,
     episode_length=40, unroll_length=2, grad_updates_per_iteration=2, batch_size=32,
     buffer_size=512, min_replay_size=64, num_evals=2, num_eval_envs=2,
-    sac=SACConfig(policy_hidden=(16,), critic_hidden=(16,)), model="brax")
+    sac=SACConfig(policy_hidden=(16,), critic_hidden=(16,)), model="point")
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +184,7 @@ def test_full_planar_training_phase_takes_one_update_per_4_env_steps():
 
 
 def test_prefill_holds_each_random_action_for_its_repeat():
-    cfg = config_lib.preset("hopper", "demo", "train", num_envs=4, min_replay_size=24,
+    cfg = config_lib.preset("probe", "demo", "train", num_envs=4, min_replay_size=24,
                             total_env_steps=400, num_evals=2, episode_length=100,
                             batch_size=8, buffer_size=1000, prefill_action_repeat=3,
                             sac=SACConfig(policy_hidden=(8,), critic_hidden=(8,)), protocol="fast")

@@ -29,7 +29,7 @@ def _saved_sac_target(cfg):
 
 def test_cli_rejects_bad_input(tmp_path):
     r = _cli("--env", "humanoid")
-    assert r.returncode == 2 and "known envs: ant, halfcheetah, hopper, walker2d" in r.stderr
+    assert r.returncode == 2 and "known envs: ant, halfcheetah, hopper, walker2d, probe" in r.stderr
     r = _cli("--env", "hopper", "--batch-size", "0", "--run-dir", str(tmp_path / "x"))
     assert r.returncode == 2 and "'batch_size'" in r.stderr
     assert not (tmp_path / "x").exists()  # nothing written for a refused config
@@ -70,10 +70,10 @@ def test_git_revision_says_when_the_code_differs_from_head(tmp_path):
     assert cli.git_revision(pkg) == head + "-dirty"
 
 
-# The CLI tests' training run: hopper at the demo size, 4 envs, 48 iterations a chunk. The
+# The CLI tests' training run: the probe task (no MuJoCo: it compiles in seconds) at the demo size, 4 envs, 48 iterations a chunk. The
 # chunk's program depends on the iterations a chunk, so the runs below keep 48 (6 chunks of
 # 1200 env steps, or 2 of 448) and compile it once, into the session's compilation cache.
-CLI_RUN = ["--env", "hopper", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "4",
+CLI_RUN = ["--env", "probe", "--phase", "train", "--size", "demo", "--protocol", "fast", "--num-envs", "4",
            "--min-replay-size", "64", "--episode-length", "30", "--num-eval-envs", "2",
            "--batch-size", "32"]
 TWO_CHUNKS = ["--total-env-steps", "448", "--num-evals", "2"]
@@ -81,7 +81,7 @@ TWO_CHUNKS = ["--total-env-steps", "448", "--num-evals", "2"]
 
 def _cli_config(total_env_steps, num_evals):
     """The Config the CLI builds from CLI_RUN with these two flags."""
-    return config_lib.preset("hopper", "demo", phase="train", num_envs=4, min_replay_size=64,
+    return config_lib.preset("probe", "demo", phase="train", num_envs=4, min_replay_size=64,
                              episode_length=30, num_eval_envs=2, batch_size=32,
                              total_env_steps=total_env_steps, num_evals=num_evals, protocol="fast")
 
@@ -100,7 +100,7 @@ def test_cli_tiny_run_writes_its_run_directory(tmp_path):
     assert tail[2] == (f"  next: python -m srlar_jax.plot {run} | python -m srlar_jax.evaluate "
                        f"--run {run} --episodes 16 [--video {run}/episode.mp4]")
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["config"]["env"] == "hopper" and cfg["config"]["num_envs"] == 4
+    assert cfg["config"]["env"] == "probe" and cfg["config"]["num_envs"] == 4
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["chunk"]) for r in rows] == [1, 2]
     assert "eval/return" in rows[0] and "env_steps" in rows[0]
