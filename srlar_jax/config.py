@@ -180,10 +180,11 @@ class Config:
     """A training run (either phase) of one task, over `num_seeds` seeds in one program."""
 
     env: str = "ant"
-    """Task: one of ant, halfcheetah, hopper, walker2d."""
+    """Task: ant, halfcheetah, hopper, walker2d (the paper's), probe (a plain-JAX test task) or
+    one added with envs.register."""
     model: str = "sero"
     """The task's model: sero (SeRO's files and resets, the paper's setting) or brax (ours:
-    Brax's files, Euler, fewer solver iterations; faster)."""
+    Brax's files, Euler, fewer solver iterations; faster); the probe has one, point."""
     phase: envs.Phase = "train"
     """train: the normal task, episodes end on leaving the training distribution.
     recover: spawn out of distribution, reward 0 while OOD."""
