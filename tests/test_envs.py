@@ -354,8 +354,10 @@ def _step(env, state):
     return _jit(env, "step")(state, jnp.zeros(env.action_size))
 
 
+# The phase rules (envs._RecoveryRules) are one code for every task: tested on the probe task,
+# whose step compiles in a second (an Ant step takes a minute on 2 cores).
 def test_termination_rules_on_constructed_states():
-    train_env, rec_env = envs.make("ant", "train"), envs.make("ant", "recover")
+    train_env, rec_env = envs.make("probe", "train"), envs.make("probe", "recover")
     flipped = _jit(rec_env, "reset")(jax.random.PRNGKey(0))
     # Recovery, never returned: OOD does not end the episode; reward 0.
     s = _step(rec_env, flipped)
@@ -378,9 +380,9 @@ def test_termination_rules_on_constructed_states():
 def test_transition_flags_the_ood_of_both_of_its_states():
     # obs_ood is the state's own flag (the KL of Eq. 3 uses it), ood the next state's (the
     # reward zeroing and the aux rewards use it): a turn-over step is (1, 0), a fall (0, 1).
-    flipped = _jit(envs.make("ant", "recover"), "reset")(jax.random.PRNGKey(0))
-    upright = _jit(envs.make("ant", "train"), "reset")(jax.random.PRNGKey(0))
-    a = jnp.zeros(8)
+    flipped = _jit(envs.make("probe", "recover"), "reset")(jax.random.PRNGKey(0))
+    upright = _jit(envs.make("probe", "train"), "reset")(jax.random.PRNGKey(0))
+    a = jnp.zeros(envs.make("probe", "train").action_size)
     for s, s_next, want in ((flipped, upright, (1, 0)), (upright, flipped, (0, 1)),
                             (upright, upright, (0, 0))):
         tr = envs.transition(s, a, s_next)
@@ -390,9 +392,8 @@ def test_transition_flags_the_ood_of_both_of_its_states():
 
 
 def test_time_limit_truncates_without_terminating():
-    # Three steps before the default limit (1000), so that the step is the program the
-    # termination test compiled (a shorter episode_length would be another compile).
-    env = envs.make("ant", "train")
+    # Three steps before the default limit (1000).
+    env = envs.make("probe", "train")
     s = _jit(env, "reset")(jax.random.PRNGKey(0))
     s = s.replace(info={**s.info, "steps": s.info["steps"] + (env.episode_length - 3)})
     flags = []
@@ -403,7 +404,7 @@ def test_time_limit_truncates_without_terminating():
 
 
 def test_unknown_env_and_phase_name_the_known_ones():
-    with pytest.raises(envs.UnknownEnvError, match="known envs: ant, halfcheetah, hopper, walker2d"):
+    with pytest.raises(envs.UnknownEnvError, match="known envs: ant, halfcheetah, hopper, walker2d, probe"):
         envs.make("humanoid", "train")
     with pytest.raises(envs.UnknownEnvError, match="known phases: train, recover"):
         envs.make("ant", "retrain")
