@@ -244,7 +244,16 @@ def load_pretrained_dir(path, env_name: str, obs_size: int, action_size: int,
     meta = json.loads((path / "pretrained.json").read_text())
     if meta.get("env") != env_name:
         raise CheckpointError(f"{path} holds a policy of env {meta.get('env')!r}, not {env_name!r}")
-    tree = restore_pytree(path / "params", pretrained_target(obs_size, action_size, sac_config))
+    try:
+        tree = restore_pytree(path / "params", pretrained_target(obs_size, action_size, sac_config))
+    except CheckpointError as e:
+        saved = meta.get("sac") or {}
+        widths = {k: tuple(saved[k]) for k in ("policy_hidden", "critic_hidden") if k in saved}
+        if widths and widths != {k: tuple(getattr(sac_config, k)) for k in widths}:
+            flags = " ".join(f"--sac.{k.replace('_', '-')} {' '.join(map(str, v))}"
+                             for k, v in widths.items())
+            raise CheckpointError(f"{e}. Its networks have other widths: pass {flags}") from None
+        raise
     return tree, meta
 
 

@@ -59,7 +59,8 @@ def test_shipped_sero_policy_loads_with_its_variance_map(name, model):
 
 def test_shipped_policy_of_other_widths_is_refused():
     env, obs, act = _sizes("ant")
-    with pytest.raises(checkpoint.CheckpointError, match="config expects"):
+    with pytest.raises(checkpoint.CheckpointError, match="config expects.*pass --sac.policy-hidden "
+                       "256 256 --sac.critic-hidden 256 256$"):
         checkpoint.load_pretrained("ant", obs, act, SACConfig(policy_hidden=(64, 64)),
                                    model="brax")
     with pytest.raises(checkpoint.CheckpointError, match="shipped: brax/ant, brax/ant-sero"):
