@@ -31,6 +31,10 @@ def updates_per_seed(config: dict, env_steps: float) -> int:
     return max(0, round((env_steps - warmup) / spi)) * config["grad_updates_per_iteration"]
 
 
+def _order(row: dict) -> tuple:
+    return row["method"], row["updates"], row["setting"]
+
+
 def rows(run: _results.Run) -> list[dict]:
     cfg = run.config
     setting = f"{cfg['num_envs']} envs x {cfg['grad_updates_per_iteration']} updates"
@@ -47,7 +51,7 @@ def rows(run: _results.Run) -> list[dict]:
                         "above_half": int(np.sum(col(RATIO) > 0.5)), "seeds": len(at),
                         "train_returned": float(np.mean(col("train/returned_fraction"))),
                         "alpha": float(np.mean(col("sac/alpha")))})
-    return sorted(out, key=lambda r: (r["method"], r["updates"], r["setting"]))
+    return sorted(out, key=_order)
 
 
 def table(all_rows: list[dict]) -> str:
@@ -70,8 +74,7 @@ def main(argv: list[str] | None = None) -> None:
         runs = [_results.load_run(r) for r in args.runs]
     except _results.RunDirError as e:
         sys.exit(f"compare_by_updates: {e}")
-    text = table(sorted((r for run in runs for r in rows(run)),
-                        key=lambda r: (r["method"], r["updates"], r["setting"])))
+    text = table(sorted((r for run in runs for r in rows(run)), key=_order))
     if args.out:
         tmp = pathlib.Path(args.out).with_suffix(".tmp")
         tmp.write_text(text)

@@ -116,7 +116,15 @@ class _RecoveryRules:
     """The two phases' rules (DESIGN.md, "Environments") over a task's physics: a subclass
     gives `pipeline_init(q, qd)`, `pipeline_step(state, action)` (states with `q` and `qd`),
     `normal_reset`, `recovery_reset`, `is_ood`, `task_reward`, `observe`, `phase` and
-    `episode_length`."""
+    `episode_length` (set by `_set_phase`)."""
+
+    def _set_phase(self, phase: str, episode_length: int) -> None:
+        """Checks and sets the phase and the time limit (env steps)."""
+        if phase not in PHASES:
+            raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self.phase, self.episode_length = phase, int(episode_length)
 
     @property
     def observation_size(self) -> int:
@@ -174,10 +182,7 @@ class RecoveryEnv(_RecoveryRules, PipelineEnv):
     rest_spawn_on_floor: bool = True  # lower or raise the recovery spawn onto the floor
 
     def __init__(self, phase: str = "train", episode_length: int = EPISODE_LENGTH):
-        if phase not in PHASES:
-            raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
-        if episode_length < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self._set_phase(phase, episode_length)
         spec = mujoco.MjSpec.from_file(str(ASSETS / self.xml))
         self.edit_model(spec)
         self.mj_model = spec.compile()
@@ -192,8 +197,6 @@ class RecoveryEnv(_RecoveryRules, PipelineEnv):
         if self.mjx_opt:
             sys = sys.tree_replace({f"opt.{k}": v for k, v in self.mjx_opt.items()})
         super().__init__(sys=sys, backend="mjx", n_frames=self.n_frames)
-        self.phase = phase
-        self.episode_length = int(episode_length)
         self._floor = _check_supported_geoms(self.mj_model)
         self._init_q = np.asarray(self.mj_model.qpos0 if self.init_qpos() is None
                                   else self.init_qpos(), dtype=np.float64)
@@ -561,11 +564,7 @@ class Probe(_RecoveryRules):
     reset_noise = 0.1
 
     def __init__(self, phase: str = "train", episode_length: int = EPISODE_LENGTH):
-        if phase not in PHASES:
-            raise UnknownEnvError(f"unknown phase {phase!r}; known phases: {', '.join(PHASES)}")
-        if episode_length < 1:
-            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
-        self.phase, self.episode_length = phase, int(episode_length)
+        self._set_phase(phase, episode_length)
 
     def pipeline_init(self, q, qd) -> ProbeState:
         return ProbeState(jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32))
