@@ -26,6 +26,12 @@ def _collides_with_floor(model: mujoco.MjModel) -> np.ndarray:
 
 # Every task on each of its models.
 TASK_MODELS = [(name, model) for name in envs.TASKS for model in envs.models(name)]
+# The same pairs for the tests that compile a pair's MJX physics (~40 s a pair on 2 cores):
+# the default run has every task's default model and the brax Ant (the fast protocol's Ant),
+# `-m slow` the other brax models.
+PHYSICS_PAIRS = [pytest.param(name, model, marks=pytest.mark.slow)
+                 if model != envs.default_model(name) and name != "ant" else (name, model)
+                 for name, model in TASK_MODELS]
 
 
 @pytest.mark.parametrize("name,model", TASK_MODELS)
@@ -56,12 +62,14 @@ def _jit(env, method):
 @functools.lru_cache(maxsize=None)
 def _rollout_program(name, model):
     """The recovery env and a jitted rollout of it from a reset under a given action sequence
-    (ROLLOUT_STEPS actions): one compile per env, which the zero-action and the random-action
-    tests share."""
+    (ROLLOUT_STEPS actions), with the training env's resets from 64 keys beside it: one
+    compile per task and model, which the zero-action, random-action and reset tests share."""
     env = envs.make(name, "recover", model=model)
+    normal_env = envs.make(name, "train", model=model)
 
     @jax.jit
     def run(key, actions):
+        normal = jax.vmap(normal_env.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
         state = env.reset(key)
 
         def one(s, a):
@@ -75,7 +83,8 @@ def _rollout_program(name, model):
 
         ps = state.pipeline_state
         start = dict(low=env.lowest_point(ps), q=ps.q, qd=ps.qd, x=ps.x.pos[0, 0],
-                     ood=state.metrics["ood"], returned=state.info["returned"])
+                     ood=state.metrics["ood"], returned=state.info["returned"],
+                     normal_ood=normal.metrics["ood"], normal_returned=normal.info["returned"])
         _, traj = jax.lax.scan(one, state, actions)
         return start, traj
 
@@ -89,7 +98,7 @@ def _zero_action_rollout(name, model=None):
     return jax.device_get(run(jax.random.PRNGKey(0), jnp.zeros((ROLLOUT_STEPS, env.action_size))))
 
 
-@pytest.mark.parametrize("name,model", TASK_MODELS)
+@pytest.mark.parametrize("name,model", PHYSICS_PAIRS)
 def test_spawn_pose_rests_on_the_floor_and_stays_finite(name, model):
     start, traj = _zero_action_rollout(name, model)
     s0_low = start["low"]
@@ -129,7 +138,7 @@ def _random_action_rollout(name, model):
     return env, np.asarray(actions, np.float64), start, traj
 
 
-@pytest.mark.parametrize("name,model", TASK_MODELS)
+@pytest.mark.parametrize("name,model", PHYSICS_PAIRS)
 def test_mjx_step_follows_native_mujoco_on_the_envs_model(name, model):
     env, actions, start, traj = _random_action_rollout(name, model)
     m = env.mj_model
@@ -153,12 +162,11 @@ def test_flipped_ant_under_zero_action_earns_zero_but_records_true_reward():
     assert not traj["done"].any()  # never returned, so OOD does not end the episode
 
 
-@pytest.mark.parametrize("name,model", TASK_MODELS)
+@pytest.mark.parametrize("name,model", PHYSICS_PAIRS)
 def test_normal_resets_in_distribution_and_recovery_resets_ood(name, model):
-    keys = jax.random.split(jax.random.PRNGKey(1), 64)
-    normal = jax.jit(jax.vmap(envs.make(name, "train", model=model).reset))(keys)
-    assert np.all(np.asarray(normal.metrics["ood"]) == 0)
-    assert np.all(np.asarray(normal.info["returned"]) == 1)
+    start = _zero_action_rollout(name, model)[0]  # with the training env's resets, 64 keys
+    assert np.all(start["normal_ood"] == 0)
+    assert np.all(start["normal_returned"] == 1)
     # The recovery reset's only noise is HalfCheetah's velocity: the rollouts' resets (two
     # keys, no compile of their own) stand for it.
     for start in (_zero_action_rollout(name, model)[0], _random_action_rollout(name, model)[2]):
@@ -428,7 +436,44 @@ def test_register_adds_a_task_everywhere_and_refuses_duplicates():
         envs.make("nope")
 
 
-def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypatch):
+# A capsule on a hinge over a floor: the smallest RecoveryEnv, whose MJX step compiles in
+# seconds (a task's takes ~30 s on 2 cores).
+PENDULUM_XML = """<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1"/>
+    <body name="pole" pos="0 0 1">
+      <joint name="hinge" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.05"/>
+    </body>
+  </worldbody>
+  <actuator><motor joint="hinge" gear="10"/></actuator>
+</mujoco>
+"""
+
+
+def _pendulum_env(tmp_path, phase="recover", episode_length=10):
+    (tmp_path / "pendulum.xml").write_text(PENDULUM_XML)
+
+    class Pendulum(envs.RecoveryEnv):
+        xml = str(tmp_path / "pendulum.xml")  # absolute: ASSETS / xml is this path
+        rest_spawn_on_floor = False
+
+        def recovery_qpos(self):
+            return np.array([np.pi])
+
+        def is_ood(self, ps):
+            return jnp.cos(ps.q[0]) < 0
+
+        def task_reward(self, ps0, ps, action):
+            return -jnp.square(ps.q[0]), ps.qd[0]
+
+        def observe(self, ps):
+            return jnp.concatenate([ps.q, ps.qd])
+
+    return Pendulum(phase, episode_length)
+
+
+def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypatch, tmp_path):
     # RecoveryEnv._physics: Brax's physics under a jit of the env's own, so a program that
     # steps the env from several places (other scans, other batch sizes) traces MJX once.
     from brax.envs.base import PipelineEnv
@@ -436,7 +481,7 @@ def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypa
     brax_step, traced = PipelineEnv.pipeline_step, []
     monkeypatch.setattr(PipelineEnv, "pipeline_step",
                         lambda self, ps, a: traced.append(a.shape) or brax_step(self, ps, a))
-    env = envs.make("hopper", "recover", 10, model="brax")  # any model; brax's compiles fastest
+    env = _pendulum_env(tmp_path)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
     action = jax.random.uniform(jax.random.PRNGKey(1), (3, env.action_size), minval=-1, maxval=1)
 

@@ -95,12 +95,16 @@ def test_pretrained_ant_walks_forward_on_the_cpu():
 
 
 def test_warm_start_loads_the_networks_into_every_seed():
-    from srlar_jax import config as config_lib, train
+    # On the probe task (its step compiles in seconds): networks of another key, with a
+    # normaliser that has seen 1000 observations, in the tree format load_pretrained returns.
+    from srlar_jax import config as config_lib, networks, train
 
-    cfg = config_lib.preset("hopper", "demo", protocol="fast", num_envs=2, min_replay_size=4,
+    cfg = config_lib.preset("probe", "demo", protocol="fast", num_envs=2, min_replay_size=4,
                             num_seeds=2, sac=SACConfig())
-    env, obs, act = _sizes("hopper")
-    tree, _ = checkpoint.load_pretrained("hopper", obs, act, cfg.sac, model="brax")
+    env, obs, act = _sizes("probe", "point")
+    tree = checkpoint.pretrained_networks(make_sac(obs, act, cfg.sac).init(jax.random.PRNGKey(7)))
+    seen = jax.random.normal(jax.random.PRNGKey(8), (1000, obs))
+    tree["normalizer"] = networks.RunningStats.init(obs).update(seen)
     trainer = train.make_trainer(cfg, tree)
     rs = jax.jit(jax.vmap(trainer.init))(train.seed_keys(cfg))
     for i in range(2):
