@@ -153,13 +153,14 @@ def test_kl_term_pulls_the_policy_to_the_reference():
                        jnp.zeros(64), jnp.zeros(64), jnp.zeros(64), jnp.zeros(64))
     kl = lambda s: float(jnp.mean(networks.gaussian_kl(*sac.actor.apply(s.policy_params, obs),
                                                        *sac.actor.apply(ref, obs))))
-    _, m0 = sac.update(state, batch, jax.random.PRNGKey(3))
+    update = jax.jit(sac.update)  # one compile for the three updates (eager runs op by op)
+    _, m0 = update(state, batch, jax.random.PRNGKey(3))
     np.testing.assert_allclose(m0["kl_to_pretrained"], kl(state), rtol=1e-5)
     state = _train(sac, state, lambda k: batch, 500, jax.random.PRNGKey(4))
     assert kl(state) < 0.05 * m0["kl_to_pretrained"]
     # With itself as the reference the term is exactly 0.
     same = state.replace(reference_policy_params=state.policy_params)
-    assert float(sac.update(same, batch, jax.random.PRNGKey(5))[1]["kl_to_pretrained"]) == 0.0
+    assert float(update(same, batch, jax.random.PRNGKey(5))[1]["kl_to_pretrained"]) == 0.0
 
 
 def test_kl_term_starts_at_kl_start_update():
@@ -177,18 +178,18 @@ def test_kl_term_starts_at_kl_start_update():
     key = jax.random.PRNGKey(3)
     close = lambda a, b: jax.tree.map(  # noqa: E731
         lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), a, b)
-    step = jax.jit(delayed.update)
-    for n, reference in ((0, plain), (2, plain), (3, with_kl), (7, with_kl)):
+    step, plain_step, kl_step = (jax.jit(s.update) for s in (delayed, plain, with_kl))
+    for n, reference in ((0, plain_step), (2, plain_step), (3, kl_step), (7, kl_step)):
         s_n = state.replace(num_updates=jnp.asarray(n, jnp.int32))
         got, m = step(s_n, batch, key)
-        want, m_want = reference.update(s_n, batch, key)
+        want, m_want = reference(s_n, batch, key)
         close(got.policy_params, want.policy_params)
-        _, m_kl = with_kl.update(s_n, batch, key)
+        _, m_kl = kl_step(s_n, batch, key)
         np.testing.assert_allclose(m["kl_to_pretrained"], m_kl["kl_to_pretrained"], rtol=1e-6)
         assert float(m["kl_to_pretrained"]) > 0
     # The switch moved the policy: the two references differ at this state.
-    a = plain.update(state, batch, key)[0].policy_params
-    b = with_kl.update(state, batch, key)[0].policy_params
+    a = plain_step(state, batch, key)[0].policy_params
+    b = kl_step(state, batch, key)[0].policy_params
     assert max(float(jnp.max(jnp.abs(x - y))) for x, y in
                zip(jax.tree.leaves(a), jax.tree.leaves(b))) > 1e-5
 
