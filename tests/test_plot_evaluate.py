@@ -226,7 +226,7 @@ def _fake_run(path: pathlib.Path, env_name="hopper", policy_env="hopper", seeds=
     networks for `policy_env`'s sizes and config.json naming `env_name`."""
     obs, act = evaluate._env_sizes(policy_env, "brax")  # config.json names no model: brax
     sac = make_sac(obs, act, TINY_SAC)
-    states = jax.vmap(sac.init)(jax.random.split(jax.random.PRNGKey(1), seeds))
+    states = jax.jit(jax.vmap(sac.init))(jax.random.split(jax.random.PRNGKey(1), seeds))
     path.mkdir(parents=True)
     checkpoint.save_pytree(path / "policy", states)
     (path / "config.json").write_text(json.dumps(

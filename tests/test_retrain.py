@@ -277,14 +277,14 @@ def test_kl_over_the_anchor_set_takes_its_states_from_the_anchor_set():
     state = sac.init(jax.random.PRNGKey(0))
     state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(1)).policy_params)
     retrainer = retrain.make_retrainer(cfg, env, sac, saved)
-    rstate = retrainer.init(state, jax.random.PRNGKey(2))
+    rstate = jax.jit(retrainer.init)(state, jax.random.PRNGKey(2))  # eager runs op by op
     b, k = cfg.batch_size, jax.random.split(jax.random.PRNGKey(3), 3)
     z = jnp.zeros(b)
     batch = Transition(jax.random.normal(k[0], (b, env.observation_size)),
                        jax.random.uniform(k[1], (b, env.action_size), minval=-1, maxval=1), z,
                        jax.random.normal(k[2], (b, env.observation_size)), z, z, jnp.ones(b),
                        z, z, z)
-    _, _, m = retrainer.update(state, rstate, batch, jax.random.PRNGKey(4))
+    _, _, m = jax.jit(retrainer.update)(state, rstate, batch, jax.random.PRNGKey(4))
     want = networks.gaussian_kl(*sac.actor.apply(state.policy_params, s0[None]),
                                 *sac.actor.apply(state.reference_policy_params, s0[None]))
     np.testing.assert_allclose(m["kl_to_pretrained"], float(want[0]), rtol=1e-5)
