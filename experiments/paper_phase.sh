@@ -13,11 +13,14 @@ out=${OUT:-/tmp/out}; mkdir -p "$out"
 methods=${METHODS:-sero}
 n=$(wc -w <<< "$methods")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 2))")
+# 5 seeds unless the extra arguments give --num-seeds (e.g. 10 for --retrain.methods srlar sac).
+seeds=(--num-seeds 5)
+case " $* " in *" --num-seeds "* | *" --num-seeds="*) seeds=() ;; esac
 for method in $methods; do
   dir=runs/paper-$env-$phase-$method
   if [ -f "$dir/config.json" ]; then how=(--resume "$dir"); else how=(--run-dir "$dir"); fi
   python3 -m srlar_jax.train --env "$env" --phase "$phase" --retrain.method "$method" \
-    --num-seeds 5 --checkpoint-every 1000 --time-limit "$limit" "${how[@]}" "$@" \
+    "${seeds[@]}" --checkpoint-every 1000 --time-limit "$limit" "${how[@]}" "$@" \
     > "$out/$phase-$method.log" 2>&1 &
 done
 wait
