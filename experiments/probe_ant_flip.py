@@ -139,7 +139,7 @@ def v_spawn_joints0(m, q):
     q = q.copy()
     q[7:] = 0.0
     from srlar_jax import envs
-    return m, envs._rest_on_floor(m, q, 2)
+    return m, envs.rest_on_floor(m, q, 2)
 
 
 def v_sero(m, q):
@@ -156,7 +156,7 @@ def v_spawn_legs_down(m, q):
             lo, hi = m.jnt_range[j]
             q[m.jnt_qposadr[j]] = lo if abs(lo) < abs(hi) else hi
     from srlar_jax import envs
-    return m, envs._rest_on_floor(m, q, 2)
+    return m, envs.rest_on_floor(m, q, 2)
 
 
 VARIANTS = {"env": v_env, "xml_solver": v_xml_solver, "gym_solver": v_gym_solver,

@@ -122,7 +122,7 @@ _SERO_JOINTS = {
 
 def _task_class(task: str) -> type:
     """The registered env class of a built-in task (read its `xml` without building an env)."""
-    return envs._REGISTRY[task]
+    return envs.env_class(task, "brax")  # the model of its 2026-12-18 runs
 
 
 def sero_joints_xml(task: str) -> str:
@@ -169,12 +169,12 @@ def _cheetah(joints: str = "ours", thigh_deg: float | None = None,
     if thigh_deg is not None:
         q = spawn.copy()
         q[m.joint("bthigh").qposadr[0]] = np.deg2rad(thigh_deg)
-        spawn = envs._rest_on_floor(m, q, env.z_index)
+        spawn = envs.rest_on_floor(m, q, env.z_index)
     return env, m, spawn
 
 
 def _pitch_wrap(a):
-    # A NumPy twin of envs._wrap_angle (jnp), for HalfCheetah.is_ood's rule (|wrapped root
+    # A NumPy twin of envs.wrap_angle (jnp), for HalfCheetah.is_ood's rule (|wrapped root
     # pitch| > pi/2) in the native loop: a jax call per physics step would dominate it.
     return (a + np.pi) % (2 * np.pi) - np.pi
 

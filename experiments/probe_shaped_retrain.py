@@ -69,7 +69,7 @@ def shaped_class(env_name: str, shaping: float):
             nxt = super().step(state, action)
             if self.phase != "recover" or shaping == 0:
                 return nxt
-            pitch = jnp.abs(envs._wrap_angle(nxt.pipeline_state.q[2]))
+            pitch = jnp.abs(envs.wrap_angle(nxt.pipeline_state.q[2]))
             ood = nxt.metrics["ood"] > 0
             bonus = shaping * (1.0 - pitch / jnp.pi)
             return nxt.replace(reward=jnp.where(ood, bonus, nxt.reward))

@@ -84,7 +84,7 @@ def _check_supported_geoms(model: mujoco.MjModel) -> np.ndarray:
     return floor
 
 
-def _rest_on_floor(model: mujoco.MjModel, qpos: np.ndarray, z_index: int,
+def rest_on_floor(model: mujoco.MjModel, qpos: np.ndarray, z_index: int,
                    clearance: float = 1e-3) -> np.ndarray:
     """Shifts the root height `qpos[z_index]` so the lowest body point sits `clearance` above
     the floor: a spawn pose that neither interpenetrates the floor nor drops onto it."""
@@ -104,7 +104,8 @@ def _quat_up_z(quat):
     return (w * w - x * x - y * y + z * z) / (w * w + x * x + y * y + z * z)
 
 
-def _wrap_angle(a):
+def wrap_angle(a):
+    """Angle `a` (radians) wrapped into [-pi, pi)."""
     return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
@@ -202,7 +203,7 @@ class RecoveryEnv(_RecoveryRules, PipelineEnv):
                                   else self.init_qpos(), dtype=np.float64)
         spawn = self.recovery_qpos()
         if self.rest_spawn_on_floor:
-            spawn = _rest_on_floor(self.mj_model, spawn, self.z_index)
+            spawn = rest_on_floor(self.mj_model, spawn, self.z_index)
         self._spawn_q = jnp.asarray(spawn, jnp.float32)
 
     # --- task definition (overridden per task) ---
@@ -344,7 +345,7 @@ class HalfCheetah(RecoveryEnv):
         return self._spawn_q, self.reset_noise * jax.random.normal(rng, (self.sys.qd_size(),))
 
     def is_ood(self, ps):
-        return jnp.abs(_wrap_angle(ps.q[2])) > jnp.pi / 2
+        return jnp.abs(wrap_angle(ps.q[2])) > jnp.pi / 2
 
     def task_reward(self, ps0, ps, action):
         v = self.forward_velocity(ps0, ps)
@@ -355,7 +356,7 @@ class HalfCheetah(RecoveryEnv):
         # cheetah that turns over backwards (through 180 degrees) is seen at the angles the
         # training phase saw, not 2 pi away. The training phase ends at |pitch| > pi/2, where
         # the wrap changes nothing.
-        q = ps.q.at[2].set(_wrap_angle(ps.q[2]))
+        q = ps.q.at[2].set(wrap_angle(ps.q[2]))
         return jnp.concatenate([q[1:], ps.qd])
 
 
@@ -645,13 +646,18 @@ def make(name: str, phase: str = "train", episode_length: int = EPISODE_LENGTH,
          model: str | None = None) -> RecoveryEnv:
     """Builds task `name` (one of `known_envs()`) in `phase` ("train" or "recover") on `model`
     (one of `models(name)`; None: `default_model(name)`)."""
+    return env_class(name, model)(phase=phase, episode_length=episode_length)
+
+
+def env_class(name: str, model: str | None = None) -> type:
+    """The class `make` builds for task `name` on `model` (None: `default_model(name)`)."""
     if name not in _REGISTRY:
         raise UnknownEnvError(f"unknown env {name!r}; known envs: {', '.join(known_envs())}")
     model = default_model(name) if model is None else model
     if model not in _REGISTRY[name]:
         raise UnknownEnvError(f"env {name!r} has no model {model!r}; its models: "
                               f"{', '.join(models(name))}")
-    return _REGISTRY[name][model](phase=phase, episode_length=episode_length)
+    return _REGISTRY[name][model]
 
 
 def transition(state: State, action: jax.Array, next_state: State) -> Transition:

@@ -429,6 +429,10 @@ def test_register_adds_a_task_everywhere_and_refuses_duplicates():
         envs.register("hopper", StrictHopper)
     envs.register("strict_hopper_test", StrictHopper, overwrite=True)
     assert "strict_hopper_test" in envs.known_envs()
+    assert envs.env_class("strict_hopper_test") is StrictHopper  # its only model: the default
+    assert envs.env_class("hopper", "brax") is envs.Hopper
+    with pytest.raises(envs.UnknownEnvError, match="has no model 'nope'; its models: sero, brax"):
+        envs.env_class("hopper", "nope")
     cfg = config_lib.Config(env="strict_hopper_test", num_envs=4, batch_size=32, buffer_size=1000,
                             min_replay_size=64)
     assert cfg.env == "strict_hopper_test"
