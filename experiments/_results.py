@@ -154,6 +154,10 @@ class Group:
         """The key in each seed's last evaluation row."""
         return np.array([s.last(key) for s in self.seeds], dtype=float)
 
+    def last_mean(self, key: str, n: int) -> np.ndarray:
+        """The mean of the key over each seed's last `n` evaluation rows (all, if fewer)."""
+        return np.array([np.mean(s.column(key)[-n:]) for s in self.seeds], dtype=float)
+
     def aligned(self, key: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
         """(env steps, values[seed, step]) on the env steps every seed has evaluated at: the
         common prefix when a seed stopped early. Both empty when the seeds share none (runs of

@@ -41,6 +41,7 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, float]]] = {
 }
 PAPER_LABEL = "paper, gym-MuJoCo reward scale"
 NOT_RUN = "not run"
+LAST_EVALS = 3  # the scale-free table's steadier ratio: each seed's mean over its last 3 evals
 
 
 def fmt_mean_std(values: np.ndarray, digits: int = 2) -> str:
@@ -84,13 +85,14 @@ def _steps_to_return(g: Group) -> str:
 def scale_free_table(groups: dict[tuple[str, str], Group]) -> list[str]:
     """Per task with a run and per method: final return, its AUC, ratio, returned fraction."""
     lines = _header(["Task", "Method", "Seeds", "Final eval/return", "AUC of eval/return",
-                     "AUC over env steps", "Ratio to pi_pre (normal env)", "Returned fraction",
+                     "AUC over env steps", "Ratio to pi_pre (normal env)",
+                     f"Ratio, mean of the last {LAST_EVALS} evals", "Returned fraction",
                      "Steps to return"])
     for task in [t for t in TASKS if any((t, m) in groups for m in METHODS)]:
         for m in METHODS:
             head = [TASK_LABELS[task], METHOD_LABELS[m]]
             if (task, m) not in groups:
-                lines.append(_row(head + [NOT_RUN] + [""] * 6))
+                lines.append(_row(head + [NOT_RUN] + [""] * 7))
                 continue
             g = groups[(task, m)]
             steps, values = g.aligned(RETURN)
@@ -100,6 +102,7 @@ def scale_free_table(groups: dict[tuple[str, str], Group]) -> list[str]:
             lines.append(_row(head + [
                 str(len(g.seeds)), fmt_mean_std(g.finals(RETURN)), auc, span,
                 fmt_mean_std(g.finals("eval/return_ratio_to_pretrained"), 3),
+                fmt_mean_std(g.last_mean("eval/return_ratio_to_pretrained", LAST_EVALS), 3),
                 fmt_mean_std(g.finals("eval/returned_fraction"), 3), _steps_to_return(g)]))
     return lines
 
@@ -161,7 +164,9 @@ def render(groups: dict[tuple[str, str], Group], skipped: list[res.Run]) -> str:
     scale_free = (f"Ratio: final `{RETURN}` over pi_pre's normal-env eval return "
                   "(`eval/return_ratio_to_pretrained`). AUC: trapezoid of the eval/return curve "
                   "over env steps divided by the span (the curve's mean over env steps), on the "
-                  "env steps that every seed of the group evaluated at. Steps to return: over "
+                  "env steps that every seed of the group evaluated at. The mean of the last "
+                  f"{LAST_EVALS} evals: each seed's ratio averaged over its last {LAST_EVALS} "
+                  "evaluations, a steadier score than one evaluation. Steps to return: over "
                   f"the seeds whose last evaluation had a returned episode. All: mean ± {std}.")
     throughput = ("Env steps/s from metrics.csv: env steps after the first chunk (which "
                   "includes the replay prefill) times seeds, over those chunks' seconds.")

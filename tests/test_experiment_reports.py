@@ -156,11 +156,13 @@ def test_scale_free_table_and_auc(runs):
             assert row[4] == expected_cell(auc)
             assert row[5] == f"{x[0]:.0f}–{x[-1]:.0f} ({n} evals)"
             assert row[6] == expected_cell(finals / PRETRAINED_RETURN, 3)
-            assert row[7] == expected_cell(fracs, 3)
+            last3 = np.array([np.mean(r[-3:]) for r in d["returns"]]) / PRETRAINED_RETURN
+            assert row[7] == expected_cell(last3, 3)
+            assert row[8] == expected_cell(fracs, 3)
             # steps to return: only seeds with a returned episode at their last evaluation
             stt = [100.0 + 10 * d["index"][s] + (len(d["steps"][s]) - 1)
                    for s in range(len(finals)) if fracs[s] > 0]
-            assert row[8] == expected_cell(stt, 1)
+            assert row[9] == expected_cell(stt, 1)
 
 
 def test_runs_table_provenance(runs):
