@@ -85,7 +85,7 @@ def _check_supported_geoms(model: mujoco.MjModel) -> np.ndarray:
 
 
 def rest_on_floor(model: mujoco.MjModel, qpos: np.ndarray, z_index: int,
-                   clearance: float = 1e-3) -> np.ndarray:
+                  clearance: float = 1e-3) -> np.ndarray:
     """Shifts the root height `qpos[z_index]` so the lowest body point sits `clearance` above
     the floor: a spawn pose that neither interpenetrates the floor nor drops onto it."""
     floor = _check_supported_geoms(model)

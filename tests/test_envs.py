@@ -164,12 +164,12 @@ def test_flipped_ant_under_zero_action_earns_zero_but_records_true_reward():
 
 @pytest.mark.parametrize("name,model", PHYSICS_PAIRS)
 def test_normal_resets_in_distribution_and_recovery_resets_ood(name, model):
-    start = _zero_action_rollout(name, model)[0]  # with the training env's resets, 64 keys
-    assert np.all(start["normal_ood"] == 0)
-    assert np.all(start["normal_returned"] == 1)
+    zero_start = _zero_action_rollout(name, model)[0]  # with the training env's 64 resets
+    assert np.all(zero_start["normal_ood"] == 0)
+    assert np.all(zero_start["normal_returned"] == 1)
     # The recovery reset's only noise is HalfCheetah's velocity: the rollouts' resets (two
     # keys, no compile of their own) stand for it.
-    for start in (_zero_action_rollout(name, model)[0], _random_action_rollout(name, model)[2]):
+    for start in (zero_start, _random_action_rollout(name, model)[2]):
         assert start["ood"] == 1 and start["returned"] == 0
 
 
@@ -455,7 +455,8 @@ PENDULUM_XML = """<mujoco>
 """
 
 
-def _pendulum_env(tmp_path, phase="recover", episode_length=10):
+def _pendulum_env(tmp_path):
+    """The pendulum in the recovery phase, 10-step episodes."""
     (tmp_path / "pendulum.xml").write_text(PENDULUM_XML)
 
     class Pendulum(envs.RecoveryEnv):
@@ -474,7 +475,7 @@ def _pendulum_env(tmp_path, phase="recover", episode_length=10):
         def observe(self, ps):
             return jnp.concatenate([ps.q, ps.qd])
 
-    return Pendulum(phase, episode_length)
+    return Pendulum("recover", 10)
 
 
 def test_the_physics_is_traced_once_per_env_and_computes_what_brax_does(monkeypatch, tmp_path):
