@@ -37,9 +37,10 @@ import time
 
 from _results import METHODS
 from srlar_jax import cli
-from srlar_jax.config import METHOD_SWITCHES, SIZES
+from srlar_jax.config import SIZES
+from srlar_jax.methods import SRLAR_PROGRAM
 
-ONE_PROGRAM = tuple(METHOD_SWITCHES)
+ONE_PROGRAM = SRLAR_PROGRAM
 """The methods `--one-program` runs together: those `--retrain.methods` can hold."""
 
 

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from srlar_jax import temp_file_beside
+from srlar_jax import methods, temp_file_beside
 
 try:
     from orbax.checkpoint._src import asyncio_utils as _orbax_asyncio
@@ -280,7 +280,7 @@ def shipped_dir(env_name: str, method: str = "srlar", model: str = "sero",
                 root=PRETRAINED) -> pathlib.Path:
     """Where the policy shipped for `env_name` on `model` lives: `<model>/<env>` for SAC's
     training phase (every method but SeRO), `<model>/<env>-sero` for SeRO's dropout actor."""
-    return pathlib.Path(root) / model / (f"{env_name}-sero" if method == "sero" else env_name)
+    return pathlib.Path(root) / model / (f"{env_name}-sero" if methods.is_sero(method) else env_name)
 
 
 def shipped_recovered_dir(env_name: str, model: str = "sero", root=PRETRAINED) -> pathlib.Path:

@@ -38,7 +38,7 @@ import numpy as np
 import tyro
 
 import srlar_jax
-from srlar_jax import checkpoint, config as config_lib, envs, parallel
+from srlar_jax import checkpoint, config as config_lib, envs, methods, parallel
 from srlar_jax.config import Config, ConfigError
 
 
@@ -318,7 +318,7 @@ def _pretrained_path(source: str, cfg: Config, announce: bool = False) -> pathli
             raise UsageError(f"{flag} {source}: not a pretrained directory (no pretrained.json); "
                              "pass a run's pretrained/ directory or 'shipped'")
         return path
-    sero = cfg.retrain.method == "sero"
+    sero = methods.is_sero(cfg.retrain.method)
     path = checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model)
     dropout_actor = checkpoint.shipped_dir(cfg.env, "sero", cfg.model)
     if not path.exists() and not sero and dropout_actor.exists():
@@ -405,7 +405,7 @@ def load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
     path = _pretrained_path(source, cfg, announce=True)
     env = cfg.make_env()
     obs_size = env.observation_size
-    sero = cfg.retrain.method == "sero"
+    sero = methods.is_sero(cfg.retrain.method)
     tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
     trained_on = checkpoint.pretrained_model(meta)
     if trained_on != cfg.model:
@@ -672,7 +672,7 @@ def _main(argv=None) -> int:
           + (f" / methods {', '.join(cfg.retrain.methods)} ({_per_method(cfg)} each, one program)"
              if cfg.retrain.methods else
              f" / method {cfg.retrain.method}"
-             if cfg.phase == "recover" or cfg.retrain.method == "sero" else "")
+             if cfg.phase == "recover" or methods.is_sero(cfg.retrain.method) else "")
           + f" / model {cfg.model} / protocol {args.protocol} / size {size_note}", flush=True)
     print(f"  {len(devices)} {devices[0].platform} device(s) ({devices[0].device_kind}); "
           f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs; {_fmt_steps(cfg.total_env_steps)} env "
@@ -875,7 +875,7 @@ def _main(argv=None) -> int:
         "env_steps": int(last["env_steps"][best]),
         **{k: float(v[best]) for k, v in last.items() if k.startswith("eval/")},
         "sac": dataclasses.asdict(cfg.sac), "method": seed_methods[best], **sero_meta})
-    if cfg.phase == "train" and cfg.retrain.method != "sero":
+    if cfg.phase == "train" and not methods.is_sero(cfg.retrain.method):
         one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(final_sac))
         n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
         print(f"  anchor set of pi_pre: {n} state-action pairs with returns in "

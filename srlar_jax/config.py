@@ -17,7 +17,7 @@ from typing import Literal
 
 import jax
 
-from srlar_jax import envs
+from srlar_jax import envs, methods
 from srlar_jax.sac import SACConfig
 
 Size = Literal["full", "demo"]
@@ -156,11 +156,11 @@ class RetrainConfig:
 
     @property
     def uses_aux_reward(self) -> bool:
-        return self.method in ("srlar", "aux_only")
+        return methods.get(self.method).aux_reward
 
     @property
     def uses_kl(self) -> bool:
-        return self.method in ("srlar", "kl_only")
+        return methods.get(self.method).kl
 
     def seed_methods(self, num_seeds: int) -> tuple[str, ...]:
         """Each seed's method: `methods` in blocks, or `method` for all."""
@@ -168,11 +168,6 @@ class RetrainConfig:
             return (self.method,) * num_seeds
         block = num_seeds // len(self.methods)
         return tuple(m for m in self.methods for _ in range(block))
-
-
-# (aux reward on, KL on) of the methods `RetrainConfig.methods` can hold.
-METHOD_SWITCHES = {"srlar": (1.0, 1.0), "aux_only": (1.0, 0.0), "kl_only": (0.0, 1.0),
-                   "sac": (0.0, 0.0)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -369,13 +364,14 @@ def validate(c: Config) -> None:
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
     if r.methods:
-        bad = [m for m in r.methods if m not in METHOD_SWITCHES]
+        bad = [m for m in r.methods if m not in methods.SRLAR_PROGRAM]
         _require(not bad, "retrain.methods",
-                 f"can hold {', '.join(METHOD_SWITCHES)} (srlar's program), got {', '.join(map(repr, bad))}")
+                 f"can hold {', '.join(methods.SRLAR_PROGRAM)} (srlar's program), got {', '.join(map(repr, bad))}")
         _require(len(set(r.methods)) == len(r.methods), "retrain.methods",
                  f"names each method once, got {' '.join(r.methods)}")
-        _require(r.method == "srlar", "retrain.methods",
-                 f"runs srlar's program: leave retrain.method at srlar (got {r.method!r})")
+        _require(r.method == methods.DEFAULT, "retrain.methods",
+                 f"runs {methods.DEFAULT}'s program: leave retrain.method at {methods.DEFAULT} "
+                 f"(got {r.method!r})")
         _require(c.phase == "recover", "retrain.methods", "is for phase recover")
         _require(c.num_seeds % len(r.methods) == 0, "retrain.methods",
                  f"needs num_seeds ({c.num_seeds}) to be a multiple of its {len(r.methods)} methods")
@@ -495,7 +491,7 @@ def preset(env: str = "ant", size: Size | Literal["auto"] = "auto", phase: str =
         elif size == "full":
             fields.update(_TRAIN_FULL.get(env, {}))
         model = "brax" if "brax" in envs.models(env) else envs.default_model(env)
-        if method != "sero":  # pi_pre's critic and temperature, as SeRO's own retraining does not
+        if not methods.is_sero(method):  # pi_pre's critic and temperature, as SeRO's own retraining does not
             retrain_fields = dict(load_critic=True, reset_temperature=False)
     aux, consol = SERO_COEFS[env]
     retrain = fields.get("retrain", RetrainConfig())

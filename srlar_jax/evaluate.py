@@ -60,7 +60,7 @@ import mujoco
 import numpy as np
 
 import srlar_jax
-from srlar_jax import checkpoint, envs
+from srlar_jax import checkpoint, envs, methods
 from srlar_jax.sac import SAC, SACConfig, make_sac
 
 
@@ -139,7 +139,7 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
                             f"{', '.join(envs.known_envs())}")
     method = (cfg.get("retrain") or {}).get("method", "srlar")
     model = cfg.get("model", "brax")  # runs from before the model switch ran on brax
-    dropout = _sero_dropout(cfg.get("retrain")) if method == "sero" else 0.0
+    dropout = _sero_dropout(cfg.get("retrain")) if methods.is_sero(method) else 0.0
     sac_config = sac_config_from_dict(cfg.get("sac"), dropout)
     obs_size, action_size = _env_sizes(env_name, model)
     sac = make_sac(obs_size, action_size, sac_config)
@@ -168,7 +168,7 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
                         f"{policy_dir} (seed {seed_index} of {num_seeds}, phase "
                         f"{cfg.get('phase', '?')}"
                         + (f", method {method})" if cfg.get("phase") == "recover"
-                           or method == "sero" else ")"),
+                           or methods.is_sero(method) else ")"),
                         int(cfg.get("episode_length", envs.EPISODE_LENGTH)), method, model)
 
 
@@ -207,7 +207,7 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
     method = meta.get("method", "srlar")
     model = checkpoint.pretrained_model(meta)
     sac_config = sac_config_from_dict(meta.get("sac"),
-                                      _sero_dropout(None) if method == "sero" else 0.0)
+                                      _sero_dropout(None) if methods.is_sero(method) else 0.0)
     obs_size, action_size = _env_sizes(env_name, model)
     try:
         tree, meta = checkpoint.load_pretrained_dir(path, env_name, obs_size, action_size,

@@ -29,8 +29,8 @@ from brax.envs.base import State
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from srlar_jax import envs, parallel, replay, retrain, sero as sero_lib
-from srlar_jax.config import METHOD_SWITCHES, Config
+from srlar_jax import envs, methods, parallel, replay, retrain, sero as sero_lib
+from srlar_jax.config import Config
 from srlar_jax.replay import BufferState, ReplayBuffer, Transition
 from srlar_jax.sac import SAC, SACState, make_sac
 
@@ -133,7 +133,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "
                          "networks as initial_networks (see checkpoint.load_pretrained)")
     r = config.retrain
-    use_sero = r.method == "sero"
+    use_sero = methods.is_sero(r.method)
     initial_networks = dict(initial_networks or {}) or None
     variance_max = initial_networks.pop("sero_variance_max", None) if initial_networks else None
     anchor_set = initial_networks.pop("anchor_set", None) if initial_networks else None
@@ -590,7 +590,7 @@ def with_seed_methods(config: Config, run_state: RunState) -> RunState:
     (`RetrainState.switches`); unchanged without retrain.methods."""
     if not config.retrain.methods:
         return run_state
-    switches = jnp.asarray([METHOD_SWITCHES[m] for m in
+    switches = jnp.asarray([methods.get(m).switches for m in
                             config.retrain.seed_methods(config.num_seeds)], jnp.float32)
     return run_state.replace(retrain=run_state.retrain.replace(switches=switches))
 

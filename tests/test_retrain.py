@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from srlar_jax import checkpoint, config as config_lib, envs, train
+from srlar_jax import checkpoint, config as config_lib, envs, methods, train
 from srlar_jax.replay import Transition
 from srlar_jax.sac import SACConfig
 
@@ -604,7 +604,8 @@ def test_a_seeds_method_switches_its_aux_reward_and_kl():
     r_aux = retrainer.aux_rewards(state, rstate, batch, batch.obs, batch.action, k_anchor)
     sac_steps = {True: jax.jit(kl_sac.update), False: jax.jit(plain.update)}
     policies = []
-    for method, (aux_on, kl_on) in config_lib.METHOD_SWITCHES.items():
+    for method in methods.SRLAR_PROGRAM:
+        aux_on, kl_on = methods.get(method).switches
         got, _, m = step(state, rstate.replace(switches=jnp.asarray([aux_on, kl_on])), batch, key)
         seen = batch.replace(reward=batch.reward + aux_on * ood * r_aux)
         want, _ = sac_steps[bool(kl_on)](state, seen, k_sac)

@@ -1,0 +1,55 @@
+"""The retraining methods and what each one switches on: the one place a method name is read.
+
+SRL-AR and its ablations are one program with two switches (Eq. 2's auxiliary reward and
+Eq. 3's KL to pi_pre); plain SAC is that program with both off. SeRO
+(papers/sero-baseline-facts.md) has a dropout actor, the uncertainty reward and the
+consolidation term, and a training phase of its own that records the variance map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One retraining method's switches."""
+
+    name: str
+    aux_reward: bool
+    """Adds Eq. 2's auxiliary reward, which trains the encoder of Eq. 1."""
+    kl: bool
+    """Adds Eq. 3's KL to pi_pre to the actor loss."""
+    sero: bool = False
+    """SeRO's dropout actor, u(s) and consolidation, with its own pi_pre (trained with
+    `--phase train --retrain.method sero`)."""
+
+    @property
+    def switches(self) -> tuple[float, float]:
+        """(aux reward on, KL on) as the per-seed values of srlar's program."""
+        return float(self.aux_reward), float(self.kl)
+
+
+_ALL = (Method("srlar", aux_reward=True, kl=True),
+        Method("aux_only", aux_reward=True, kl=False),
+        Method("kl_only", aux_reward=False, kl=True),
+        Method("sero", aux_reward=False, kl=False, sero=True),
+        Method("sac", aux_reward=False, kl=False))
+METHODS: dict[str, Method] = {m.name: m for m in _ALL}
+# The default method, whose program runs the methods of SRLAR_PROGRAM side by side
+# (`--retrain.methods`).
+DEFAULT = "srlar"
+SRLAR_PROGRAM = tuple(m.name for m in _ALL if not m.sero)
+
+
+def get(name: str) -> Method:
+    """The method called `name`; a ValueError names the known ones."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}: one of {', '.join(METHODS)}") from None
+
+
+def is_sero(name: str) -> bool:
+    """Whether `name` is SeRO, whose actor has dropout and whose pi_pre is its own."""
+    return get(name).sero

@@ -1,0 +1,40 @@
+"""The method table: its switches as the paper defines the methods, and the one place a method
+name is read."""
+
+import pathlib
+import re
+
+import pytest
+
+from srlar_jax import config as config_lib, methods
+
+PACKAGE = pathlib.Path(methods.__file__).parent
+
+
+def test_switches_are_the_papers_definitions_of_the_methods():
+    # Table 2's ablations: SRL-AR has both terms, each ablation one, SAC and SeRO neither.
+    want = {"srlar": (1.0, 1.0), "aux_only": (1.0, 0.0), "kl_only": (0.0, 1.0),
+            "sac": (0.0, 0.0), "sero": (0.0, 0.0)}
+    assert {name: m.switches for name, m in methods.METHODS.items()} == want
+    assert [name for name, m in methods.METHODS.items() if m.sero] == ["sero"]
+    assert set(methods.SRLAR_PROGRAM) == set(want) - {"sero"}
+
+
+def test_the_config_offers_exactly_the_tables_methods():
+    assert set(config_lib.METHODS) == set(methods.METHODS)
+
+
+def test_an_unknown_method_names_the_known_ones():
+    with pytest.raises(ValueError, match="unknown method 'srl'.*srlar, aux_only"):
+        methods.get("srl")
+
+
+def test_no_module_but_methods_compares_a_method_name():
+    names = "|".join(methods.METHODS)
+    compare = re.compile(rf"""(==|!=)\s*["']({names})["']|["']({names})["']\s*(==|!=)"""
+                         rf"""|method\s+(not\s+)?in\s+\(""")
+    found = [f"{path.name}:{i}: {line.strip()}"
+             for path in sorted(PACKAGE.glob("*.py")) if path.name != "methods.py"
+             for i, line in enumerate(path.read_text().splitlines(), 1)
+             if "method" in line and compare.search(line)]
+    assert not found, "\n".join(found)
