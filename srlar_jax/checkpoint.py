@@ -107,13 +107,25 @@ def _is_empty(x) -> bool:
     return int(np.prod(np.shape(x))) == 0
 
 
+def to_host(tree: Any) -> Any:
+    """NumPy copies of a tree of (possibly multi-host) arrays, on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return multihost_utils.process_allgather(x, tiled=True)
+        return np.asarray(x)  # already whole on this process
+
+    return jax.tree.map(one, tree)
+
+
 def save_pytree(path, tree: Any) -> None:
     """Writes `tree` to `path` (which must not exist). In a multi-host job every process
     calls it (multi-host arrays are gathered) and process 0 writes."""
     path = pathlib.Path(path).absolute()
-    from srlar_jax import parallel  # noqa: PLC0415 (parallel imports config, config envs)
-
-    host = parallel.to_host(tree)
+    host = to_host(tree)
     if jax.process_index() != 0:
         return
     if path.exists():

@@ -26,6 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from srlar_jax import checkpoint
+from srlar_jax.checkpoint import to_host  # noqa: F401 (this module's name for it)
 from srlar_jax.config import Config
 
 AXES = ("seeds", "data")
@@ -115,20 +116,6 @@ def run_state_shardings(mesh: Mesh, run_state_shape: Any) -> Any:
 def seeds_sharding(mesh: Mesh) -> NamedSharding:
     """Per-seed values (keys, metrics): split over "seeds", replicated over "data"."""
     return NamedSharding(mesh, P("seeds"))
-
-
-def to_host(tree: Any) -> Any:
-    """NumPy copies of a tree of (possibly multi-host) arrays, on every process."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)
-    from jax.experimental import multihost_utils
-
-    def one(x):
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            return multihost_utils.process_allgather(x, tiled=True)
-        return np.asarray(x)  # already whole on this process
-
-    return jax.tree.map(one, tree)
 
 
 def global_array(x, sharding: NamedSharding) -> jax.Array:
