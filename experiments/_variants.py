@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from srlar_jax import cli, config as config_lib, train
+from srlar_jax import config as config_lib, pretrained, train
 
 VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
             "kl_only": ("recover", "kl_only"), "srlar": ("recover", "srlar"),
@@ -37,6 +37,6 @@ def variant_config(name: str, env: str, size: str, **changes) -> config_lib.Conf
 
 def variant_trainer(cfg: config_lib.Config) -> train.Trainer:
     """The trainer of `cfg`, with pi_pre and its anchor set loaded for the "recover" phase."""
-    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (pretrained.load(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     return train.make_trainer(cfg, initial)

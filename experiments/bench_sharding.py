@@ -25,7 +25,7 @@ import time
 import jax
 import numpy as np
 
-from srlar_jax import cli, config as config_lib, envs, parallel, train
+from srlar_jax import config as config_lib, envs, parallel, pretrained, train
 
 
 def main():
@@ -47,7 +47,7 @@ def main():
     sharded_cfg = dataclasses.replace(cfg, devices=a.devices)
     initial = None
     if a.phase == "recover":  # the shipped pi_pre (and its anchor set), as the CLI loads it
-        initial, _ = cli.load_initial_networks(cfg.retrain.pretrained, cfg)
+        initial, _ = pretrained.load(cfg.retrain.pretrained, cfg)
     keys = train.seed_keys(cfg)
 
     paths = {}

@@ -406,11 +406,11 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     compiled with `xla_options` (XLA options of ours alone: Brax's trainer keeps the
     defaults), None for the defaults; `split`: the evaluation a program of its own, as the
     CLI's --split-evaluation makes it."""
-    from srlar_jax import cli, train as train_lib
+    from srlar_jax import cli, pretrained, train as train_lib
 
     cfg = our_config(args, num_seeds, method, encoder_update_every)
     t0 = time.perf_counter()
-    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (pretrained.load(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     start, chunk = train_lib.compiled_seed_functions(trainer)

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from _rollouts import held_random_start
-from srlar_jax import abstraction, checkpoint, cli, config as config_lib, train
+from srlar_jax import abstraction, checkpoint, config as config_lib, pretrained, train
 
 # Steps before the first return, grouped: [lo, hi] inclusive.
 GROUPS = ((1, 1), (2, 5), (6, 20), (21, 50), (51, 100), (101, 10**9))
@@ -142,7 +142,7 @@ def main():
     if args.as_iterations and any(n % g for n in args.updates):
         p.error(f"--as-iterations: every --updates value must be a multiple of "
                 f"grad_updates_per_iteration ({g})")
-    nets, _ = cli.load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
+    nets, _ = pretrained.load("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     env_probe = trainer.env  # the recovery env
     retrainer = trainer.retrainer

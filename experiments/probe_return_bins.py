@@ -28,7 +28,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from srlar_jax import abstraction, checkpoint, cli, config as config_lib, train
+from srlar_jax import abstraction, checkpoint, config as config_lib, pretrained, train
 
 
 def main():
@@ -53,7 +53,7 @@ def main():
         retrain=dataclasses.replace(base.retrain, label_critic=args.label_critic,
                                     return_range=args.return_range,
                                     label_ood_value=args.label_ood_value))
-    nets, _ = cli.load_initial_networks("shipped", cfg)  # pi_pre and its anchor set
+    nets, _ = pretrained.load("shipped", cfg)  # pi_pre and its anchor set
     trainer = train.make_trainer(cfg, nets)
     rs = jax.device_get(jax.jit(trainer.init)(jax.random.PRNGKey(args.seed)))
 

@@ -257,7 +257,7 @@ def train_command_config(train_args: str):
 
 
 def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
-    from srlar_jax import cli, train as train_lib
+    from srlar_jax import cli, pretrained, train as train_lib
 
     if args.train_args:
         cfg, method = train_command_config(args.train_args)
@@ -272,7 +272,7 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
     cfg = dataclasses.replace(cfg, num_evals=1,
                               total_env_steps=(cfg.prefill_iterations + args.iterations) * spi)
     assert cfg.iterations_per_chunk == args.iterations, cfg.iterations_per_chunk
-    initial = (cli.load_initial_networks(cfg.retrain.pretrained, cfg)[0]
+    initial = (pretrained.load(cfg.retrain.pretrained, cfg)[0]
                if cfg.phase == "recover" else None)
     trainer = train_lib.make_trainer(cfg, initial)
     start, _ = train_lib.compiled_seed_functions(trainer)

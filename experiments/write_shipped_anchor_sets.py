@@ -16,7 +16,7 @@ import shutil
 
 import jax
 
-from srlar_jax import checkpoint, cli, config as config_lib, envs
+from srlar_jax import checkpoint, config as config_lib, envs, pretrained
 
 
 def main():
@@ -37,7 +37,7 @@ def main():
             shutil.rmtree(target)
         nets, _ = checkpoint.load_pretrained_dir(path, name, env.observation_size,
                                                  env.action_size, cfg.sac)
-        n = cli.write_anchor_set(path, cfg, nets, jax.random.PRNGKey(0))
+        n = pretrained.write_anchor_set(path, cfg, nets, jax.random.PRNGKey(0))
         rtg = checkpoint.load_anchor_set(path, env.observation_size, env.action_size).return_to_go
         print(f"{name}: {n} pairs, return-to-go in [{float(rtg.min()):.1f}, {float(rtg.max()):.1f}]"
               f", mean {float(rtg.mean()):.1f}; wrote {target}")

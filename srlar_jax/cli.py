@@ -39,6 +39,7 @@ import tyro
 
 import srlar_jax
 from srlar_jax import checkpoint, config as config_lib, envs, methods, parallel
+from srlar_jax import pretrained as pretrained_lib
 from srlar_jax.config import Config, ConfigError
 
 
@@ -298,45 +299,6 @@ def _check_run_dir(path: pathlib.Path, overwrite: bool) -> None:
                          "--overwrite to replace it or choose another --run-dir")
 
 
-def _check_source(source: str, cfg: Config) -> None:
-    """Refuses a pi_pre or warm-start directory that is not there, before anything is loaded."""
-    _pretrained_path(source, cfg)
-
-
-def _pretrained_path(source: str, cfg: Config, announce: bool = False) -> pathlib.Path:
-    """The pretrained directory `source` names ("shipped": the one shipped for the run's env,
-    model and method); raises a one-line error where there is none. Until SAC's pi_pre is
-    shipped for a model, SeRO's dropout actor (dropout off) stands in for it (`announce`
-    says so)."""
-    flag = "--retrain.pretrained" if cfg.phase == "recover" else "--init-from"
-    if source != "shipped":
-        path = pathlib.Path(source)
-        if not path.is_dir():
-            raise UsageError(f"{flag} {source}: no such directory; pass a run's pretrained/ "
-                             "directory or 'shipped'")
-        if not (path / "pretrained.json").exists():
-            raise UsageError(f"{flag} {source}: not a pretrained directory (no pretrained.json); "
-                             "pass a run's pretrained/ directory or 'shipped'")
-        return path
-    sero = methods.is_sero(cfg.retrain.method)
-    path = checkpoint.shipped_dir(cfg.env, cfg.retrain.method, cfg.model)
-    dropout_actor = checkpoint.shipped_dir(cfg.env, "sero", cfg.model)
-    if not path.exists() and not sero and dropout_actor.exists():
-        if announce:
-            print(f"  no SAC pi_pre shipped for {cfg.env} on model {cfg.model} yet: using SeRO's "
-                  f"dropout actor {dropout_actor}, dropout off", flush=True)
-        return dropout_actor
-    if not path.exists():
-        actor = "SeRO's dropout actor" if sero else "SAC's actor"
-        raise checkpoint.CheckpointError(
-            f"no pretrained policy ({actor}) is shipped for {cfg.env!r} on model {cfg.model!r} "
-            f"yet (expected {path}); shipped: {', '.join(checkpoint.shipped())}. Train one "
-            f"with `python -m srlar_jax.train --env {cfg.env} --phase train --model {cfg.model}"
-            + (" --retrain.method sero" if sero else "") + "` and pass its run_dir/pretrained "
-            "as --retrain.pretrained, or choose another --model or --retrain.method")
-    return path
-
-
 def _row_writer(f, resumed: pathlib.Path | None, first_row: dict) -> csv.DictWriter:
     """The metrics writer on `f`: a new CSV gets `first_row`'s columns and a header; a resumed
     one (`resumed`, its path) keeps the columns of its header, so rows of newer code leave out
@@ -376,56 +338,6 @@ def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
     if path.exists() and any(path.iterdir()):
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
-
-
-def export_pretrained(path: pathlib.Path, sac_state, seed_index: int, meta: dict) -> None:
-    """Writes one seed's networks and normaliser (no optimiser state) as a small checkpoint,
-    with `meta` (env, returns, the command that made it) in pretrained.json beside it."""
-    one = jax.tree.map(lambda x: x[seed_index], checkpoint.pretrained_networks(sac_state))
-    path.mkdir(parents=True, exist_ok=True)
-    checkpoint.save_pytree(path / "params", one)
-    checkpoint.write_json(path / "pretrained.json", meta)
-
-
-def write_anchor_set(path: pathlib.Path, cfg: Config, networks: dict, key) -> int:
-    """Rolls pi_pre (`networks`: one seed's pretrained tree) out in the normal env and saves its
-    anchor set (retrain.anchor_envs x retrain.anchor_steps pairs with returns) into the
-    pretrained directory `path`; returns the number of pairs."""
-    from srlar_jax import retrain, sac as sac_lib
-
-    env = cfg.make_env("train")
-    sac = sac_lib.make_sac(env.observation_size, env.action_size, cfg.sac)
-    state = sac.init(jax.random.PRNGKey(0)).replace(**networks)
-    anchors = jax.jit(retrain.make_anchor_collector(cfg, env, sac))(state, key)
-    checkpoint.save_anchor_set(path, anchors)
-    return int(anchors.obs.shape[0])
-
-
-def load_initial_networks(source: str, cfg: Config) -> tuple[dict, dict]:
-    path = _pretrained_path(source, cfg, announce=True)
-    env = cfg.make_env()
-    obs_size = env.observation_size
-    sero = methods.is_sero(cfg.retrain.method)
-    tree, meta = checkpoint.load_pretrained_dir(path, cfg.env, obs_size, env.action_size, cfg.sac)
-    trained_on = checkpoint.pretrained_model(meta)
-    if trained_on != cfg.model:
-        raise checkpoint.CheckpointError(
-            f"{path} holds a policy trained on model {trained_on!r}, this run is on model "
-            f"{cfg.model!r}: pass --model {trained_on} or a policy trained on {cfg.model!r}")
-    if sero:
-        tree["sero_variance_max"] = checkpoint.sero_variance_max(meta, path, cfg.sac)
-    if cfg.phase == "recover" and cfg.retrain.uses_aux_reward:
-        anchors = checkpoint.load_anchor_set(path, obs_size, env.action_size)
-        if anchors is None:
-            print(f"  no anchor set saved beside pi_pre in {path}: rolling one out at init "
-                  f"({cfg.retrain.anchor_envs} envs x {cfg.retrain.anchor_steps} steps)", flush=True)
-        else:
-            tree["anchor_set"] = anchors
-            print(f"  anchor set: {anchors.obs.shape[0]} pairs, loaded from beside pi_pre", flush=True)
-    what = "pi_pre" if cfg.phase == "recover" else "warm start"
-    print(f"  {what} from {path} (normal-env eval return {meta.get('eval/return', float('nan')):.1f} "
-          f"after {meta.get('env_steps', 0)} env steps)", flush=True)
-    return tree, meta
 
 
 def _prog() -> str:
@@ -638,7 +550,7 @@ def _main(argv=None) -> int:
         if main_process:
             _check_run_dir(run_dir, args.overwrite)
     if source is not None:
-        _check_source(source, cfg)
+        pretrained_lib.check(source, cfg)
     try:
         mesh = parallel.make_mesh(cfg) if cfg.devices > 1 else None
     except parallel.DeviceError as e:
@@ -655,7 +567,7 @@ def _main(argv=None) -> int:
             f"{gib(need['replay_buffer'])}, env states {gib(need['env_states'])} over "
             f"{cfg.devices} device(s)), more than the {gib(limit)} of {where}: lower "
             "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
-    initial, pre_meta = (None, {}) if source is None else load_initial_networks(source, cfg)
+    initial, pre_meta = (None, {}) if source is None else pretrained_lib.load(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
     command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
     devices = jax.devices()
@@ -868,7 +780,7 @@ def _main(argv=None) -> int:
     sero_meta = ({"sero_variance_max": [float(x) for x in np.asarray(final_sero.variance_max[best])],
                   "sero_variance_from": checkpoint.SERO_VARIANCE_FROM}
                  if final_sero is not None else {})
-    export_pretrained(run_dir / "pretrained", final_sac, best, {
+    pretrained_lib.export(run_dir / "pretrained", final_sac, best, {
         "env": cfg.env, "model": cfg.model, "phase": cfg.phase, "seed_index": best,
         "command": command,
         "device_kind": devices[0].device_kind, "git_revision": revision,
@@ -877,7 +789,7 @@ def _main(argv=None) -> int:
         "sac": dataclasses.asdict(cfg.sac), "method": seed_methods[best], **sero_meta})
     if cfg.phase == "train" and not methods.is_sero(cfg.retrain.method):
         one = jax.tree.map(lambda x: x[best], checkpoint.pretrained_networks(final_sac))
-        n = write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
+        n = pretrained_lib.write_anchor_set(run_dir / "pretrained", cfg, one, jax.random.PRNGKey(cfg.seed))
         print(f"  anchor set of pi_pre: {n} state-action pairs with returns in "
               f"{run_dir / 'pretrained' / checkpoint.ANCHORS}", flush=True)
     steady = chunk_times[1:] or chunk_times or [float("nan")]

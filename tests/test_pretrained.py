@@ -154,3 +154,21 @@ def test_recovered_needs_an_env_with_a_retrained_policy():
         evaluate.load_pretrained_policy("recovered")
     with pytest.raises(evaluate.EvaluateError, match="no retrained policy is shipped"):
         evaluate.load_pretrained_policy("recovered", "hopper")
+
+
+def test_load_finds_the_shipped_pi_pre_and_what_its_method_needs(capsys, tmp_path):
+    from srlar_jax import pretrained
+
+    cfg = config_lib.preset("ant", "demo", "recover")  # the paper setting: the sero model
+    nets, meta = pretrained.load("shipped", cfg)
+    out = capsys.readouterr().out
+    # No SAC pi_pre is shipped for the sero Ant: SeRO's actor stands in, without its anchor set.
+    assert "using SeRO's dropout actor" in out and "rolling one out at init" in out
+    assert {"policy_params", "normalizer"} <= set(nets) and "anchor_set" not in nets
+    assert "sero_variance_max" not in nets and meta["env"] == "ant"
+    sero = config_lib.preset("ant", "demo", "recover", method="sero")
+    assert "sero_variance_max" in pretrained.load("shipped", sero).networks
+    with pytest.raises(checkpoint.CheckpointError, match="no such directory"):
+        pretrained.check(str(tmp_path / "none"), cfg)
+    with pytest.raises(checkpoint.CheckpointError, match="no pretrained.json"):
+        pretrained.check(str(tmp_path), cfg)
