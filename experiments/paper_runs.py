@@ -36,7 +36,7 @@ import tarfile
 import time
 
 from _results import METHODS
-from srlar_jax import cli
+from srlar_jax import rundir
 from srlar_jax.config import SIZES
 from srlar_jax.methods import SRLAR_PROGRAM
 
@@ -86,7 +86,7 @@ def seeds_for(job: dict, extra: list[str]) -> list[str]:
 
 
 def state(run: pathlib.Path) -> str:
-    if cli.run_is_complete(run):
+    if rundir.is_complete(run):
         return "done"
     return "started" if (run / "config.json").exists() else "new"
 

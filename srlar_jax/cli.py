@@ -18,12 +18,10 @@ import argparse
 import csv
 import dataclasses
 import datetime
-import io
 import json
 import math
 import os
 import pathlib
-import re
 import shutil
 import subprocess
 import sys
@@ -39,7 +37,7 @@ import tyro
 
 import srlar_jax
 from srlar_jax import checkpoint, config as config_lib, envs, methods, parallel
-from srlar_jax import pretrained as pretrained_lib
+from srlar_jax import pretrained as pretrained_lib, rundir
 from srlar_jax.config import Config, ConfigError
 
 
@@ -216,130 +214,6 @@ def _fmt_time(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
-def committed_checkpoints(ckpt_dir: pathlib.Path) -> list[pathlib.Path]:
-    """The chunk checkpoints orbax finished writing, oldest first (an interrupted save leaves a
-    temporary directory under another name, never a chunk_NNNNN one)."""
-    if not ckpt_dir.is_dir():
-        return []
-    return sorted(p for p in ckpt_dir.iterdir()
-                  if p.is_dir() and re.fullmatch(r"chunk_\d{5}", p.name))
-
-
-def _config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Dotted names of the fields where two asdict'ed configs differ (tuples == lists)."""
-    out = []
-    for k in sorted(set(saved) | set(current)):
-        a, b = saved.get(k), current.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _config_diff(a, b, f"{prefix}{k}.")
-        elif json.loads(json.dumps(a, default=str)) != json.loads(json.dumps(b, default=str)):
-            out.append(f"{prefix}{k} ({a!r} in the run, {b!r} now)")
-    return out
-
-
-_LAYOUT_FIELDS = ("devices", "seed_devices")
-
-
-def _saved_data_shards(run_dir: pathlib.Path) -> int:
-    saved = json.loads((run_dir / "config.json").read_text())["config"]
-    return saved.get("devices", 1) // saved.get("seed_devices", 1)
-
-
-def _reshard_seeds(buffer, capacity: int, old: int, new: int):
-    """`replay.reshard` of every seed's buffer (a seeds-batched BufferState, on the host)."""
-    from srlar_jax import replay
-
-    per_seed = [replay.reshard(jax.tree.map(lambda x, i=i: np.asarray(x)[i], buffer),
-                               capacity, old, new)
-                for i in range(np.asarray(buffer.size).shape[0])]
-    return jax.tree.map(lambda *xs: np.stack(xs), *per_seed)
-
-
-def run_is_complete(run_dir: pathlib.Path) -> bool:
-    """Whether the run in `run_dir` finished: a summary.json not stopped by the time limit."""
-    summary = pathlib.Path(run_dir) / "summary.json"
-    return summary.exists() and not json.loads(summary.read_text()).get("stopped_by_time_limit")
-
-
-def _with_defaults(saved: dict, defaults: dict) -> dict:
-    """`saved` (an asdict'ed config from a run's config.json) with the fields it lacks, ones
-    added to Config after the run was made, at their defaults: a new field's default keeps
-    the behaviour from before it existed, so such a run resumes."""
-    out = dict(saved)
-    for k, v in defaults.items():
-        if k not in out:
-            out[k] = v
-        elif isinstance(v, dict) and isinstance(out[k], dict):
-            out[k] = _with_defaults(out[k], v)
-    return out
-
-
-def _check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
-    if not (run_dir / "config.json").exists():
-        raise UsageError(f"--resume {run_dir}: no run there (no config.json)")
-    if run_is_complete(run_dir):
-        raise UsageError(f"--resume {run_dir}: the run is complete (summary.json exists)")
-    saved = _with_defaults(json.loads((run_dir / "config.json").read_text())["config"],
-                           dataclasses.asdict(Config()))
-    # A run may resume on another number of devices (the buffer is re-laid out).
-    diff = _config_diff({k: v for k, v in saved.items() if k not in _LAYOUT_FIELDS},
-                        {k: v for k, v in dataclasses.asdict(cfg).items()
-                         if k not in _LAYOUT_FIELDS})
-    if diff:
-        raise UsageError(f"--resume {run_dir}: the config differs from the run's: "
-                         + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
-
-
-def _check_run_dir(path: pathlib.Path, overwrite: bool) -> None:
-    """Refuses a non-empty run directory unless `overwrite`; changes nothing."""
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"run directory {path} is a file; choose another --run-dir")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise UsageError(f"run directory {path} exists and is not empty; pass "
-                         "--overwrite to replace it or choose another --run-dir")
-
-
-def _row_writer(f, resumed: pathlib.Path | None, first_row: dict) -> csv.DictWriter:
-    """The metrics writer on `f`: a new CSV gets `first_row`'s columns and a header; a resumed
-    one (`resumed`, its path) keeps the columns of its header, so rows of newer code leave out
-    columns the run's older header lacks instead of shifting the others."""
-    header = None
-    if resumed is not None:
-        with open(resumed, newline="") as old:
-            header = next(csv.reader(old), None)
-    writer = csv.DictWriter(f, fieldnames=header or list(first_row), restval="",
-                            extrasaction="ignore")
-    if not header:
-        writer.writeheader()
-    return writer
-
-
-def _keep_csv_rows(path: pathlib.Path, chunks: int) -> list[dict]:
-    """Drops metrics rows of chunks after the checkpoint a resumed run continues from, and
-    returns the rows kept (none where the run resumes from before its first checkpoint)."""
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    kept = [r for r in rows if int(r["chunk"]) <= chunks]
-    out = io.StringIO()
-    if rows:
-        w = csv.DictWriter(out, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(kept)
-    checkpoint.write_text(path, out.getvalue())
-    return kept
-
-
-def _prepare_run_dir(path: pathlib.Path, overwrite: bool) -> None:
-    """An empty run directory at `path` (`_check_run_dir` first: a non-empty one is replaced
-    only with `overwrite`)."""
-    _check_run_dir(path, overwrite)
-    if path.exists() and any(path.iterdir()):
-        shutil.rmtree(path)
-    path.mkdir(parents=True, exist_ok=True)
-
-
 def _prog() -> str:
     """The command as the user typed it, for usage lines."""
     name = pathlib.Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
@@ -497,7 +371,7 @@ def main(argv=None) -> int:
     command = argv is None
     try:
         status = _main(argv)
-    except (UsageError, checkpoint.CheckpointError) as e:
+    except (UsageError, rundir.RunDirError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         status = 2
     except KeyboardInterrupt:
@@ -544,11 +418,11 @@ def _main(argv=None) -> int:
         run_dir = pathlib.Path(args.resume)
         if args.run_dir is not None and pathlib.Path(args.run_dir) != run_dir:
             raise UsageError("--resume DIR continues the run in DIR; leave --run-dir out")
-        _check_resume(run_dir, cfg)
+        rundir.check_resume(run_dir, cfg)
     else:
         run_dir = pathlib.Path(args.run_dir or f"runs/{cfg.env}-{cfg.phase}-{stamp}")
         if main_process:
-            _check_run_dir(run_dir, args.overwrite)
+            rundir.check_new(run_dir, args.overwrite)
     if source is not None:
         pretrained_lib.check(source, cfg)
     try:
@@ -574,7 +448,7 @@ def _main(argv=None) -> int:
     revision = git_revision()  # once, at start-up: the code this process loaded
     if args.resume is None:
         if main_process:
-            _prepare_run_dir(run_dir, args.overwrite)
+            rundir.prepare(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
             "config": dataclasses.asdict(cfg), "size": size_note, "protocol": args.protocol,
             "command": command,
@@ -597,7 +471,7 @@ def _main(argv=None) -> int:
         chunk, evaluate = train_lib.compiled_chunk_parts(trainer, layout)
     keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
-    done = committed_checkpoints(ckpt_dir) if args.resume is not None else []
+    done = rundir.committed_checkpoints(ckpt_dir) if args.resume is not None else []
     t0 = time.time()
     abstract = jax.eval_shape(start, keys)
     # The chunk program compiles in a thread (XLA releases the GIL) while `start` (networks,
@@ -611,12 +485,12 @@ def _main(argv=None) -> int:
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], abstract)
-        old_shards = _saved_data_shards(run_dir)
+        old_shards = rundir.saved_data_shards(run_dir)
         if old_shards != cfg.data_shards:
-            rs = rs.replace(buffer=_reshard_seeds(rs.buffer, cfg.buffer_size, old_shards,
-                                                  cfg.data_shards))
+            rs = rs.replace(buffer=rundir.reshard_seeds(rs.buffer, cfg.buffer_size, old_shards,
+                                                        cfg.data_shards))
             config_json = json.loads((run_dir / "config.json").read_text())
-            config_json["config"].update({k: getattr(cfg, k) for k in _LAYOUT_FIELDS})
+            config_json["config"].update({k: getattr(cfg, k) for k in rundir.LAYOUT_FIELDS})
             if main_process:
                 checkpoint.write_json(run_dir / "config.json", config_json)
             print(f"  replay buffer re-laid out from {old_shards} to {cfg.data_shards} "
@@ -650,7 +524,7 @@ def _main(argv=None) -> int:
     csv_path = run_dir / "metrics.csv"
     writer, kept_rows = None, []
     if args.resume is not None and main_process:
-        kept_rows = _keep_csv_rows(csv_path, start_chunk)
+        kept_rows = rundir.keep_csv_rows(csv_path, start_chunk)
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
@@ -663,13 +537,13 @@ def _main(argv=None) -> int:
         path = ckpt_dir / f"chunk_{chunks_done:05d}"
         if chunks_done > start_chunk and not path.exists():
             checkpoint.save_pytree(path, rs)
-            for old in committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
+            for old in rundir.committed_checkpoints(ckpt_dir)[:-args.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
 
     policies_dir = run_dir / "policies"
     if args.policy_every and main_process:
         policies_dir.mkdir(exist_ok=True)
-        committed = set(committed_checkpoints(policies_dir))
+        committed = set(rundir.committed_checkpoints(policies_dir))
         for p in policies_dir.iterdir():  # a snapshot a kill left half-written (orbax's temp dir)
             if p not in committed:
                 shutil.rmtree(p, ignore_errors=True)
@@ -716,7 +590,7 @@ def _main(argv=None) -> int:
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
                     for s in range(cfg.num_seeds)]
             if writer is None:
-                writer = _row_writer(f, csv_path if resumed_csv else None, rows[0])
+                writer = rundir.row_writer(f, csv_path if resumed_csv else None, rows[0])
             writer.writerows(rows)
             f.flush()
             if main_process:
@@ -731,7 +605,7 @@ def _main(argv=None) -> int:
             bad = [k.split("/", 1)[1] for k, v in m.items()
                    if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
             if bad:
-                good = committed_checkpoints(ckpt_dir)
+                good = rundir.committed_checkpoints(ckpt_dir)
                 print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
                       f"{steps}); stopped. Last good checkpoint: "
                       f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)

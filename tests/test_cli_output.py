@@ -294,12 +294,12 @@ def test_the_first_chunk_waits_only_for_the_compile_left_after_its_training(monk
 def test_a_resumed_runs_rows_keep_the_columns_of_its_csv(tmp_path):
     import csv
 
-    from srlar_jax import cli
+    from srlar_jax import rundir
 
     path = tmp_path / "metrics.csv"
     path.write_text("chunk,seed,chunk_seconds,env_steps\n1,0,2.5,100\n")
     with open(path, "a", newline="") as f:
-        w = cli._row_writer(f, path, {"chunk": 2, "seed": 0, "chunk_seconds": 2.0,
+        w = rundir.row_writer(f, path, {"chunk": 2, "seed": 0, "chunk_seconds": 2.0,
                                       "evaluation_seconds": 0.5, "env_steps": 200})
         w.writerow({"chunk": 2, "seed": 0, "chunk_seconds": 2.0, "evaluation_seconds": 0.5,
                     "env_steps": 200})
@@ -307,7 +307,7 @@ def test_a_resumed_runs_rows_keep_the_columns_of_its_csv(tmp_path):
     assert rows[1] == {"chunk": "2", "seed": "0", "chunk_seconds": "2.0", "env_steps": "200"}
     fresh = tmp_path / "new.csv"
     with open(fresh, "w", newline="") as f:
-        cli._row_writer(f, None, {"chunk": 1, "seed": 0}).writerow({"chunk": 1, "seed": 0})
+        rundir.row_writer(f, None, {"chunk": 1, "seed": 0}).writerow({"chunk": 1, "seed": 0})
     assert fresh.read_text().splitlines() == ["chunk,seed", "1,0"]
 
 

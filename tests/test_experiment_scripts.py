@@ -92,7 +92,7 @@ def test_xla_options_must_be_json_objects():
 class _StandInCLI:
     """`python -m srlar_jax.train` for the queue's tests, in-process and without training: it
     parses each command with the CLI's own parser (so every flag the queue writes must be one
-    the CLI takes, and the config valid), refuses a resume as the CLI does (`cli._check_resume`:
+    the CLI takes, and the config valid), refuses a resume as the CLI does (`rundir.check_resume`:
     no run there, a complete run, a changed config), and keeps the run directory's contract
     (config.json at the start; per chunk a checkpoint and a metrics row; summary.json at the
     end, `stopped_by_time_limit` when --time-limit stops it after one chunk). The CLI itself,
@@ -104,26 +104,26 @@ class _StandInCLI:
         self.calls, self.fail = [], set(fail)
 
     def run(self, cmd, stdout=None, stderr=None):
-        from srlar_jax import cli
+        from srlar_jax import cli, rundir
 
         assert cmd[:3] == [sys.executable, "-m", "srlar_jax.train"], cmd
         self.calls.append((pathlib.Path(cmd[-1]).name, cmd[3:]))
         try:
             return subprocess.CompletedProcess(cmd, self._train(cmd[3:]))
-        except cli.UsageError as e:  # as cli.main reports it
+        except (cli.UsageError, rundir.RunDirError) as e:  # as cli.main reports them
             print(f"error: {e}", file=stdout, flush=True)
             return subprocess.CompletedProcess(cmd, 2)
 
     def _train(self, argv):
-        from srlar_jax import checkpoint, cli
+        from srlar_jax import checkpoint, cli, rundir
 
         args, _ = cli.parse(argv)
         cfg, run = args.config, pathlib.Path(args.resume or args.run_dir)
         if run.name in self.fail:
             raise cli.UsageError("a failing job")
         if args.resume is not None:
-            cli._check_resume(run, cfg)
-            done = len(cli.committed_checkpoints(run / "checkpoints"))
+            rundir.check_resume(run, cfg)
+            done = len(rundir.committed_checkpoints(run / "checkpoints"))
         else:
             assert not run.exists(), f"{run} started twice"
             checkpoint.write_json(run / "config.json", {"config": dataclasses.asdict(cfg)})

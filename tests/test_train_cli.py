@@ -242,11 +242,11 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
                 assert ra[k] == rb[k], (k, ra[k], rb[k])
     pa, pb = (checkpoint.saved_shapes(d / "policy") for d in (unbroken, run))
     assert pa == pb
-    from srlar_jax import cli
+    from srlar_jax import rundir
     target = _saved_sac_target(_cli_config(1200, 6))
     sa, sb = (checkpoint.restore_pytree(d / "policy", target) for d in (unbroken, run))
     jax.tree.map(np.testing.assert_array_equal, sa, sb)
-    assert cli.committed_checkpoints(run / "checkpoints")
+    assert rundir.committed_checkpoints(run / "checkpoints")
     # The policy snapshots too: all there, none half-written, each as in the unbroken run.
     for d in (unbroken, run):
         assert sorted(p.name for p in (d / "policies").iterdir()) == [
@@ -281,17 +281,17 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
 def test_a_run_from_before_a_config_field_existed_resumes_at_its_default(tmp_path):
     # A field added to Config later (here retrain.encoder_update_every) is missing from older
     # runs' config.json: at its default it is no difference, at another value it is one.
-    from srlar_jax import cli
+    from srlar_jax import rundir
 
     cfg = config_lib.preset("hopper", "demo", "recover", protocol="fast")
     saved = dataclasses.asdict(cfg)
     del saved["retrain"]["encoder_update_every"]
     (tmp_path / "config.json").write_text(json.dumps({"config": saved}))
-    cli._check_resume(tmp_path, cfg)
+    rundir.check_resume(tmp_path, cfg)
     changed = dataclasses.replace(cfg, retrain=dataclasses.replace(cfg.retrain,
                                                                    encoder_update_every=2))
-    with pytest.raises(cli.UsageError, match=r"retrain\.encoder_update_every \(1 in the run"):
-        cli._check_resume(tmp_path, changed)
+    with pytest.raises(rundir.RunDirError, match=r"retrain\.encoder_update_every \(1 in the run"):
+        rundir.check_resume(tmp_path, changed)
 
 
 def test_memory_estimate_and_refusal_before_allocation(tmp_path):
