@@ -406,7 +406,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     compiled with `xla_options` (XLA options of ours alone: Brax's trainer keeps the
     defaults), None for the defaults; `split`: the evaluation a program of its own, as the
     CLI's --split-evaluation makes it."""
-    from srlar_jax import cli, pretrained, train as train_lib
+    from srlar_jax import pretrained, runner, train as train_lib
 
     cfg = our_config(args, num_seeds, method, encoder_update_every)
     t0 = time.perf_counter()
@@ -422,7 +422,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     # compile and run (networks, an empty buffer), then its first call is the prefill; with
     # --split-evaluation the evaluation's program compiles after it, beside the first chunk.
     abstract = jax.eval_shape(start, keys)
-    compiling = cli.BackgroundCompile(
+    compiling = runner.BackgroundCompile(
         (chunk, (abstract, train_lib.abstract_flag())),
         *([(evaluate, (abstract.sac, keys))] if split else []),
         compiler_options=xla_options or None)
@@ -430,7 +430,7 @@ def bench_our_sac(args, num_seeds: int, method: str = "sac", encoder_update_ever
     rs = jax.block_until_ready(start(keys))
     t2 = time.perf_counter()
     chunk, t_compile = compiling.result()
-    step, chunks = cli.ChunkStep(chunk, compiling, split, trainer), []
+    step, chunks = runner.ChunkStep(chunk, compiling, split, trainer), []
     t_ready = time.perf_counter()
     rs = step.prefill(rs)
     t3 = time.perf_counter()

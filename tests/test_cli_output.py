@@ -100,7 +100,7 @@ def test_check_video_dependencies_names_the_install_command(monkeypatch, module)
         evaluate.check_video_dependencies()
 
 
-# The command ended while cli.BackgroundCompile's thread waited in jaxlib for an XLA compile:
+# The command ended while runner.BackgroundCompile's thread waited in jaxlib for an XLA compile:
 # CPython ends such a daemon thread when it takes the GIL during the interpreter's shutdown,
 # through a C++ frame that cannot unwind ("FATAL: exception not rethrown", status 134).
 _ENDS_WHILE_COMPILING = """
@@ -108,7 +108,7 @@ import sys, threading, time
 import srlar_jax
 srlar_jax.quiet_dependencies()  # as the command does: one line on stderr, nothing on stdout
 import jax, jax.numpy as jnp
-from srlar_jax import checkpoint, cli
+from srlar_jax import checkpoint, cli, runner
 
 jax.config.update("jax_enable_compilation_cache", False)
 in_compile = threading.Event()
@@ -128,7 +128,7 @@ class Program:
         return Lowered()
 
 def ends(argv):
-    cli.BackgroundCompile((Program(), (jax.ShapeDtypeStruct((64, 64), jnp.float32),)))
+    runner.BackgroundCompile((Program(), (jax.ShapeDtypeStruct((64, 64), jnp.float32),)))
     in_compile.wait()
     time.sleep(1.0)  # inside the compile
     if sys.argv[1] == "refused":
@@ -226,26 +226,26 @@ def test_entry_points_run_the_commands_quietly(tmp_path):
 
 
 def test_the_compile_notice_quotes_the_longest_compile_of_a_run_like_it(tmp_path):
-    from srlar_jax import cli, config as config_lib
+    from srlar_jax import config as config_lib, runner
 
     cfg = config_lib.preset("hopper", "demo", "train", protocol="fast")
-    assert "a minute or two" in cli._compile_notice(str(tmp_path), cfg)  # nothing recorded yet
-    cli._record_compile_time(str(tmp_path), cfg, 31.4)
-    cli._record_compile_time(str(tmp_path), cfg, 7.6)  # a load from the cache: shorter
-    cli._record_compile_time(str(tmp_path), cfg, 2.0)
-    assert "up to about 31 s" in cli._compile_notice(str(tmp_path), cfg)
+    assert "a minute or two" in runner.compile_notice(str(tmp_path), cfg)  # nothing recorded yet
+    runner.record_compile_time(str(tmp_path), cfg, 31.4)
+    runner.record_compile_time(str(tmp_path), cfg, 7.6)  # a load from the cache: shorter
+    runner.record_compile_time(str(tmp_path), cfg, 2.0)
+    assert "up to about 31 s" in runner.compile_notice(str(tmp_path), cfg)
     other = config_lib.preset("ant", "demo", "recover", protocol="fast")
-    assert "a minute or two" in cli._compile_notice(str(tmp_path), other)
-    cli._record_compile_time("none", cfg, 99.0)  # the cache turned off: nothing written
-    assert "up to about 31 s" in cli._compile_notice(str(tmp_path), cfg)
+    assert "a minute or two" in runner.compile_notice(str(tmp_path), other)
+    runner.record_compile_time("none", cfg, 99.0)  # the cache turned off: nothing written
+    assert "up to about 31 s" in runner.compile_notice(str(tmp_path), cfg)
 
 
 def test_the_closing_lines_say_where_a_time_limit_stopped_the_run():
-    from srlar_jax import cli, config as config_lib
+    from srlar_jax import config as config_lib, runner
 
     cfg = config_lib.preset("ant", "full", "recover")
-    done = cli._closing_lines(cfg, "runs/x", "full", True)
-    stopped = cli._closing_lines(cfg, "runs/x", "full", True, stopped_at=554_544)
+    done = runner.closing_lines(cfg, "runs/x", "full", True)
+    stopped = runner.closing_lines(cfg, "runs/x", "full", True, stopped_at=554_544)
     assert done[1] == "1.00M env steps per seed"
     assert stopped[1] == ("554.5k of 1.00M env steps per seed (stopped by the time limit; "
                           "--resume runs/x continues it)")
@@ -259,7 +259,7 @@ def test_the_first_chunk_waits_only_for_the_compile_left_after_its_training(monk
     # chunk time - waited counts the training, and the evaluation is timed on its own.
     import time
 
-    from srlar_jax import cli
+    from srlar_jax import runner
 
     class Pending:
         def __init__(self, ready_at):
@@ -281,7 +281,7 @@ def test_the_first_chunk_waits_only_for_the_compile_left_after_its_training(monk
         sac = None
 
     t0 = time.time()
-    step = cli.ChunkStep.__new__(cli.ChunkStep)
+    step = runner.ChunkStep.__new__(runner.ChunkStep)
     step.chunk = lambda rs, flag: (rs, {"train/return": Pending(t0 + 0.3)}, None)
     step._compiling, step.split, step._train = Compiling(t0 + 0.5), True, False
     step._evaluate, step.evaluate_compile_seconds, step.waited = None, None, 0.0

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from srlar_jax import checkpoint, cli, config as config_lib, envs, evaluate
+from srlar_jax import checkpoint, config as config_lib, envs, evaluate, runner
 from srlar_jax.sac import SACConfig, make_sac
 
 
@@ -141,12 +141,12 @@ def test_shipped_recovered_ant_turns_over_from_the_flipped_spawn():
     assert (meta["env"], meta["model"], meta["phase"], meta["method"]) == ("ant", "sero",
                                                                            "recover", "srlar")
     assert meta["eval/returned_fraction"] == 1.0
-    lines = cli.recovered_lines(config_lib.preset("ant", "demo", "recover"), 4147.0,
-                                episodes=1, num_steps=40)
+    lines = runner.recovered_lines(config_lib.preset("ant", "demo", "recover"), 4147.0,
+                                   episodes=1, num_steps=40)
     back = re.search(r"in 1 of 1 episodes, after (\d+) steps", lines[0])
     assert back and int(back.group(1)) < 40, lines
     assert "--pretrained recovered --env ant" in lines[1]
-    assert cli.recovered_lines(config_lib.preset("hopper", "demo", "recover"), None) == []
+    assert runner.recovered_lines(config_lib.preset("hopper", "demo", "recover"), None) == []
 
 
 def test_recovered_needs_an_env_with_a_retrained_policy():
