@@ -198,9 +198,15 @@ def group_runs(runs: list[Run]) -> dict[tuple[str, str], Group]:
     return {k: Group(k[0], k[1], tuple(v)) for k, v in groups.items()}
 
 
-def load_groups(paths: list[str | pathlib.Path]) -> tuple[dict[tuple[str, str], Group], list[Run]]:
-    """Loads and groups the recovery-phase runs; also returns the training-phase runs skipped."""
+def load_groups(paths: list[str | pathlib.Path], until: float | None = None
+                ) -> tuple[dict[tuple[str, str], Group], list[Run]]:
+    """Loads and groups the recovery-phase runs; also returns the training-phase runs skipped.
+    `until`: keep each seed's evaluation rows up to this many env steps only."""
     runs = [load_run(p) for p in paths]
+    if until is not None:
+        runs = [dataclasses.replace(r, seeds=tuple(
+            dataclasses.replace(s, rows=tuple(row for row in s.rows if row["env_steps"] <= until))
+            for s in r.seeds)) for r in runs]
     return (group_runs([r for r in runs if r.phase == "recover"]),
             [r for r in runs if r.phase != "recover"])
 

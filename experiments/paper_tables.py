@@ -203,9 +203,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=pathlib.Path, help="run directories")
     p.add_argument("--out", type=pathlib.Path, default=None, help="also write the Markdown here")
+    p.add_argument("--until", type=float, default=None, metavar="ENV_STEPS",
+                   help="score each seed on its evaluations up to this many env steps")
     a = p.parse_args(argv)
     try:
-        groups, skipped = res.load_groups(a.runs)
+        groups, skipped = res.load_groups(a.runs, a.until)
         text = render(groups, skipped)
     except res.RunDirError as e:
         print(f"error: {e}", file=sys.stderr)

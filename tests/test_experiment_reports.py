@@ -165,6 +165,21 @@ def test_scale_free_table_and_auc(runs):
             assert row[9] == expected_cell(stt, 1)
 
 
+def test_until_scores_each_seed_on_its_evaluations_up_to_those_env_steps(runs):
+    groups, skipped = _results.load_groups(runs["dirs"], until=2500.0)
+    rows = {(r[0], r[1]): r for r in table_rows(paper_tables.render(groups, skipped),
+                                                 "## Scale-free")}
+    d = runs["data"][("hopper", "sero")]  # env steps 1500, 2000, 2500 of 6 chunks kept
+    x = np.asarray(env_steps(3))
+    ys = np.array([r[:3] for r in d["returns"]])
+    row = rows[("Hopper", "SeRO")]
+    assert row[3] == expected_cell(ys[:, -1])
+    assert row[4] == expected_cell([np.sum(np.diff(x) * (y[1:] + y[:-1]) / 2) / (x[-1] - x[0])
+                                    for y in ys])
+    assert row[5] == f"{x[0]:.0f}–{x[-1]:.0f} (3 evals)"
+    assert row[7] == expected_cell(ys.mean(axis=1) / PRETRAINED_RETURN, 3)
+
+
 def test_runs_table_provenance(runs):
     groups, skipped = _results.load_groups(runs["dirs"])
     text = paper_tables.render(groups, skipped)
