@@ -66,7 +66,7 @@ class RunOptions:
     policy_every: int = 0
     """Also keep the SAC state of every seed (networks, optimiser states, temperature: a few MB,
     no buffer) after every this many chunks, as run_dir/policies/chunk_NNNNN, to probe how the
-    policy changed during the run (e.g. experiments/probe_kl_balance.py). 0: only the final
+    policy changed during the run (e.g. experiments/archive/probe_kl_balance.py). 0: only the final
     policy/."""
     resume: Optional[str] = None
     """Continue the run in this directory from its last checkpoint. The command's config must

@@ -256,7 +256,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     def aux_rewards(sac_state, rstate, batch, obs, action, key):
         """r_aux (Eq. 2) of any state-action pairs (obs raw, as stored) under the current
         encoder, with anchors drawn as `update` draws them for `batch`: e.g. to see how it
-        grades the states before a return (experiments/probe_aux_shaping.py)."""
+        grades the states before a return (experiments/archive/probe_aux_shaping.py)."""
         params = rstate.encoder_params
         phi = encoder.apply(params["encoder"], normalize(sac_state, obs), action)
         return aux_of(sac_state, rstate, params, batch, _pool_bins(rstate, batch), phi, key)[0]
@@ -276,7 +276,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             pool = _pool_bins(rstate, batch)
             pool_bins, labelled = pool
 
-            # The scope names the step's kernels in a profile (experiments/trace_chunk.py).
+            # The scope names the step's kernels in a profile (experiments/benchmarks/trace_chunk.py).
             with jax.named_scope("encoder_update" if train_encoder else "encoder_forward"):
                 if train_encoder:
                     # Eq. 1 on pairs drawn from the replay batch and as many anchor-set rows:

@@ -1,4 +1,4 @@
-"""experiments/bench_throughput.py's report (what --table prints) on a synthetic result, and its
+"""experiments/benchmarks/bench_throughput.py's report (what --table prints) on a synthetic result, and its
 program-memory figure on a program whose sizes are known.
 
 Expected ratios are computed here from the values written, never taken from the script.
@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(ROOT / "experiments" / "benchmarks"))
 
 import bench_throughput as bench
 
@@ -89,11 +89,11 @@ def test_report_without_the_physics_limit_or_brax():
 def test_table_flag_prints_a_result_file(tmp_path):
     path = tmp_path / "bench.json"
     path.write_text(json.dumps(fake_result()))
-    out = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_throughput.py"),
+    out = subprocess.run([sys.executable, str(ROOT / "experiments" / "benchmarks" / "bench_throughput.py"),
                           "--table", str(path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == bench.report(fake_result()).strip()
-    refused = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_throughput.py")],
+    refused = subprocess.run([sys.executable, str(ROOT / "experiments" / "benchmarks" / "bench_throughput.py")],
                              capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "--out is required" in refused.stderr
 

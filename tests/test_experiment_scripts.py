@@ -16,6 +16,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))  # paper_runs, as test_experiment_reports does
+sys.path.insert(0, str(ROOT / "experiments" / "benchmarks"))  # bench_compile, _args
 
 
 def _run(script, *args, timeout=900, env=None):
@@ -26,7 +27,7 @@ def _run(script, *args, timeout=900, env=None):
 @pytest.mark.slow  # 5-12 min on a 2-core CPU: `pytest -m slow`
 def test_profile_step_times_every_stage_of_each_variant(tmp_path):
     out = tmp_path / "profile.json"
-    p = _run("profile_step.py", "--env", "hopper", "--size", "demo", "--variants", "kl_only",
+    p = _run("benchmarks/profile_step.py", "--env", "hopper", "--size", "demo", "--variants", "kl_only",
              "srlar", "--iterations", "4", "--repeats", "1", "--loop", "2", "--out", str(out))
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -43,7 +44,7 @@ def test_profile_step_times_every_stage_of_each_variant(tmp_path):
 @pytest.mark.slow  # 5-12 min on a 2-core CPU: `pytest -m slow`
 def test_compile_bench_times_each_program(tmp_path):
     out = tmp_path / "compile.json"
-    p = _run("bench_compile.py", "--env", "hopper", "--size", "demo", "--variants", "train_sac",
+    p = _run("benchmarks/bench_compile.py", "--env", "hopper", "--size", "demo", "--variants", "train_sac",
              "--out", str(out))
     assert p.returncode == 0, p.stderr[-3000:]
     (row,) = json.loads(out.read_text())["rows"]
@@ -54,7 +55,7 @@ def test_compile_bench_times_each_program(tmp_path):
 
 def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     out = tmp_path / "enc.json"
-    p = _run("bench_encoder_step.py", "--batch", "64", "--repeats", "2", "--out", str(out))
+    p = _run("benchmarks/bench_encoder_step.py", "--batch", "64", "--repeats", "2", "--out", str(out))
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
@@ -82,8 +83,9 @@ def test_xla_options_must_be_json_objects():
         with pytest.raises(argparse.ArgumentTypeError, match="JSON"):
             json_object(bad)
     # Each script that takes option sets refuses one at parse time, before compiling anything.
-    for script, flag in (("bench_compile.py", "--xla-options"), ("trace_chunk.py", "--xla-options"),
-                         ("bench_throughput.py", "--our-xla-options")):
+    for script, flag in (("benchmarks/bench_compile.py", "--xla-options"),
+                         ("benchmarks/trace_chunk.py", "--xla-options"),
+                         ("benchmarks/bench_throughput.py", "--our-xla-options")):
         p = _run(script, "--out", "unused.json", flag, "{}", "[1]", timeout=300)
         assert p.returncode == 2 and "a JSON object of XLA options is needed" in p.stderr, (
             script, p.stderr[-2000:])

@@ -1,4 +1,4 @@
-"""experiments/trace_chunk.py's reading of a profiler trace, on a synthetic perfetto file whose
+"""experiments/benchmarks/trace_chunk.py's reading of a profiler trace, on a synthetic perfetto file whose
 kernels, gaps and scopes are known: busy time, events per iteration and time by scope are
 counted here by hand from the events written."""
 
@@ -12,7 +12,7 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(ROOT / "experiments" / "benchmarks"))
 
 import trace_chunk
 

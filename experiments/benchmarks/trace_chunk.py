@@ -1,10 +1,10 @@
 """Where a training iteration's time goes on the device: a profiler trace of one training
 chunk, its kernels summed by the stage whose named scope launched them.
 
-    python3 experiments/trace_chunk.py --out $OUT/trace.json           # one GPU, bench settings
-    python experiments/trace_chunk.py --num-envs 8 --batch 64 --hidden 32 32 --iterations 3 \
+    python3 experiments/benchmarks/trace_chunk.py --out $OUT/trace.json           # one GPU, bench settings
+    python experiments/benchmarks/trace_chunk.py --num-envs 8 --batch 64 --hidden 32 32 --iterations 3 \
         --min-replay-size 64 --max-replay-size 4096 --variants sac --out /tmp/trace.json  # CPU
-    python3 experiments/trace_chunk.py --train-args '--env ant --retrain.methods srlar sac \
+    python3 experiments/benchmarks/trace_chunk.py --train-args '--env ant --retrain.methods srlar sac \
         --num-seeds 10' --out $OUT/trace.json      # the program that train command would run
 
 For each variant (--variants: the training phase's SAC, and SRL-AR retraining from the shipped
@@ -20,7 +20,7 @@ would build (its env, protocol, methods and seeds), at --iterations iterations:
   against the wall time of the traced call: a busy fraction well below 1 means the GPU waits
   between kernels (launch overhead), near 1 that the kernels themselves take the time;
 - kernels per iteration, and each kernel's mean length;
-- the kernels' time by stage: the named scopes of `train.py` (collect, with the physics
+- the kernels' time by stage: the named scopes of `train/` (collect, with the physics
   `pipeline_step` apart, store, sample, and in the updates sac_update) and `retrain.py`
   (encoder_update, encoder_forward, aux_reward), read from each kernel's XLA op name. On a GPU
   only kernels launched one by one carry that name (the event's `name` argument). XLA's

@@ -1,7 +1,7 @@
 """Our SeRO models against SeRO's own model files in native MuJoCo: the compiled models and the
 trajectories from the same states under the same actions.
 
-    python experiments/compare_sero_models.py SERO_ASSETS --out compare.json
+    python experiments/archive/compare_sero_models.py SERO_ASSETS --out compare.json
 
 SERO_ASSETS is a directory with SeRO's ant.xml, half_cheetah.xml, hopper.xml and walker2d.xml
 (its repository's envs/assets; nothing of it is kept here). Its Hopper and Walker2d use global
@@ -12,7 +12,7 @@ MjModel.from_xml_path(in))`, and pass a directory with the converted Hopper and 
 the original Ant and HalfCheetah (a converted HalfCheetah loses its settotalmass). The copies
 carry 6 significant digits, so differences of ~1e-6 in them are the conversion's.
 
-    python experiments/compare_sero_models.py --raw SERO_ASSETS --out raw.json
+    python experiments/archive/compare_sero_models.py --raw SERO_ASSETS --out raw.json
 
 compiles gymnasium's files (srlar_jax/assets/gymnasium, unedited) beside SeRO's and lists every
 array that differs, without srlar_jax: run it with MuJoCo 2.3.3 on SeRO's original files (the
@@ -29,7 +29,7 @@ import pathlib
 import mujoco
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 GYMNASIUM = ROOT / "srlar_jax" / "assets" / "gymnasium"
 FILES = {"ant": "ant.xml", "halfcheetah": "half_cheetah.xml", "hopper": "hopper.xml",
          "walker2d": "walker2d.xml"}

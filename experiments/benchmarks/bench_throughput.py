@@ -2,13 +2,13 @@
 
 Run on one GPU (everything runs on `jax.devices()[0]`):
 
-    python3 experiments/bench_throughput.py --out $OUT/bench.json
-    python3 experiments/bench_throughput.py --out $OUT/bench.json --env-sizes 1024 4096 16384 \
+    python3 experiments/benchmarks/bench_throughput.py --out $OUT/bench.json
+    python3 experiments/benchmarks/bench_throughput.py --out $OUT/bench.json --env-sizes 1024 4096 16384 \
         --sac-steps 3000000 [--seeds 1 2] [--skip-brax-sac]
 
 and, as a smoke test on a CPU (a few minutes), with tiny sizes:
 
-    python experiments/bench_throughput.py --out /tmp/bench.json --env-sizes 8 16 \
+    python experiments/benchmarks/bench_throughput.py --out /tmp/bench.json --env-sizes 8 16 \
         --other-env-sizes 8 --min-seconds 0.5 --scan-steps 20 --sac-steps 4000 \
         --sac-num-envs 16 --sac-batch 64 --min-replay-size 256 --max-replay-size 20000 \
         --hidden 32 32 --episode-length 50 --num-eval-envs 4 --seeds 1 2

@@ -1,6 +1,6 @@
 """How SeRO's variance map m_j grows over a small Ant training phase (CPU, ~3 min).
 
-    python experiments/probe_sero_variance_map.py [--envs 16] [--steps 24000] [--chunks 6]
+    python experiments/archive/probe_sero_variance_map.py [--envs 16] [--steps 24000] [--chunks 6]
 
 A SeRO training phase (`--phase train --retrain.method sero`: dropout actor, 256-unit
 hidden layers as in the full preset, a small critic) of `--steps` env steps in `--envs` envs,

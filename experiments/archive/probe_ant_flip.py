@@ -19,7 +19,7 @@ Sections (each prints a Markdown table):
    a higher spawn, more friction, wider ankle ranges, and SeRO's Ant: its ankle ranges
    reaching 0, its spawn with every joint at 0, or both).
 
-    python experiments/probe_ant_flip.py [--episodes 200] [--variant-episodes 100]
+    python experiments/archive/probe_ant_flip.py [--episodes 200] [--variant-episodes 100]
         [--cem-iters 25] [--cem-pop 64] [--sections random cem geometry variants] [--workers 1]
 """
 

@@ -20,7 +20,7 @@ step t), the rollout's state at step t - K is handed to each policy, which acts 
 brings back in distribution within that time. The random actions did, by construction, in K
 steps; a policy that finishes turn-overs already under way scores near 1.
 
-    python experiments/probe_turn_over_step.py POLICY [POLICY ...] [--lead 3 10] [--window 20] [--envs 128] [--steps 1000] [--hold 5] [--out F.json]
+    python experiments/archive/probe_turn_over_step.py POLICY [POLICY ...] [--lead 3 10] [--window 20] [--envs 128] [--steps 1000] [--hold 5] [--out F.json]
 
 POLICY: `pi_pre` (the shipped Ant policy), `zero` (the zero action), or a retraining run
 directory (its final policy, RUN_DIR/policy).

@@ -3,8 +3,8 @@ r_aux, computed as before (the pair loss encodes both members of every pair, and
 encoded once more for r_aux) and as now (`make_permuted_contrastive_loss`: the rows encoded
 once, the embeddings reused for r_aux), in one process on the same data.
 
-    python3 experiments/bench_encoder_step.py --out $OUT/encoder_step.json    # a GPU
-    python experiments/bench_encoder_step.py --batch 1024 --out /tmp/enc.json # CPU
+    python3 experiments/benchmarks/bench_encoder_step.py --out $OUT/encoder_step.json    # a GPU
+    python experiments/benchmarks/bench_encoder_step.py --batch 1024 --out /tmp/enc.json # CPU
 
 Sizes default to the Ant full preset (batch 4096 plus as many anchor rows; encoder 256x256,
 embedding 32). Prints the median time of each and the ratio now / before.

@@ -3,7 +3,7 @@ start: trace + lower and compile seconds of a whole retraining program (`train.m
 with the per-env jit on and off, each in a fresh process without a compilation cache, the
 variants alternated; and whether the two programs compute the same (bitwise).
 
-    python experiments/bench_trace_once.py --out experiments/results/<date>-trace-once/cpu.json
+    python experiments/benchmarks/bench_trace_once.py --out experiments/results/<date>-trace-once/cpu.json
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""experiments/probe_shaped_retrain.py's tables (--table, --seed-table) on synthetic JSON files.
+"""probe_shaped_retrain.py's tables (--table, --seed-table) on synthetic JSON files. Outside the
+default test run with the rest of the archive: `python -m pytest experiments/archive`.
 
 Expected figures are computed here with numpy from the values written, never taken from the
 script. Importing the script traces nothing, so this compiles no JAX.
@@ -13,8 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import probe_shaped_retrain as probe
 

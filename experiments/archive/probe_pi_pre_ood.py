@@ -5,7 +5,7 @@ Rolls the shipped policy for 50 steps from 16 normal-env resets and from 16 reco
 distribution the shipped Ant's means saturate tanh and its stds shrink: what made the KL of
 Eq. 3 over every state pin the retrained policy (experiments/results/2026-12-13-retrain/).
 
-    python experiments/probe_pi_pre_ood.py [--env ant]
+    python experiments/archive/probe_pi_pre_ood.py [--env ant]
 """
 
 import argparse

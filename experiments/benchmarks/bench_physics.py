@@ -1,5 +1,5 @@
 """Time of one env step (all envs of a batch, jitted) of a task's model under MJX solver
-settings and XLA option sets, in one process: `python experiments/bench_physics.py --env ant
+settings and XLA option sets, in one process: `python experiments/benchmarks/bench_physics.py --env ant
 --model sero --solver 100,50 8,8 --num-envs 16 256 --xla-options '{}'
 '{"xla_gpu_enable_command_buffer": "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"}'`.
 Prints a row per setting; --out writes JSON."""

@@ -1,6 +1,6 @@
 """How a dropout-trained pi_pre (SeRO's training phase) walks with its dropout on and off.
 
-    python experiments/probe_dropout_pi_pre.py srlar_jax/assets/pretrained/ant-sero --out sero-pi-pre.json
+    python experiments/archive/probe_dropout_pi_pre.py srlar_jax/assets/pretrained/ant-sero --out sero-pi-pre.json
 
 SeRO acts with its actor's dropout on, and its training run's evaluation does too. The other
 methods load a pi_pre with the dropout off (`sac.actor_dropout` = 0): the same weights as a

@@ -29,7 +29,7 @@ off), e.g. `srlar_jax/assets/pretrained/ant-sero`. The pre-return actions depend
 `--seed`, so runs that differ only in `--pi-pre` follow the same returns. `--behaviours`
 runs a subset.
 
-    python experiments/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--pi-pre DIR] [--behaviours pi_pre] [--out F.json]
+    python experiments/archive/probe_after_return.py [--envs 64] [--steps 1000] [--hold 5] [--before RUN_DIR] [--pi-pre DIR] [--behaviours pi_pre] [--out F.json]
 """
 
 import argparse

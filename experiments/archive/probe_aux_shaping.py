@@ -22,9 +22,9 @@ comes near.
 r_aux is paid only where the next state is OOD; the pair one step before the return leads to
 an in-distribution state and is paid the task reward instead, but it is scored here too.
 
-    python experiments/probe_aux_shaping.py --out aux-shaping.json
-    python experiments/probe_aux_shaping.py --retrain lambda2=0 --out aux-shaping-no-push.json
-    python experiments/probe_aux_shaping.py --table aux-shaping.json aux-shaping-no-push.json
+    python experiments/archive/probe_aux_shaping.py --out aux-shaping.json
+    python experiments/archive/probe_aux_shaping.py --retrain lambda2=0 --out aux-shaping-no-push.json
+    python experiments/archive/probe_aux_shaping.py --table aux-shaping.json aux-shaping-no-push.json
 """
 
 from __future__ import annotations

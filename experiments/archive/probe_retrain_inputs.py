@@ -7,7 +7,7 @@
    quaternion (obs[1:5]), and what they would become after 2^20 observations at the flipped
    spawn pose (the retraining prefill's size), by the exact pooled mean/variance formula.
 
-    python experiments/probe_retrain_inputs.py
+    python experiments/archive/probe_retrain_inputs.py
 """
 
 import jax

@@ -30,7 +30,7 @@ our model file), `--cheetah-thigh DEG` (the spawn's back-thigh angle; the env's 
 `--mjx-joints sero` runs the MJX rollouts on our model files with every joint difference of
 SeRO's files applied (`_SERO_JOINTS`), without pi_pre.
 
-    python experiments/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
+    python experiments/archive/probe_chance_return.py [--tasks hopper walker2d halfcheetah ant]
         [--envs 128] [--steps 1000] [--holds 1 5] [--native-cheetah 100] [--cheetah-cem 30]
         [--mjx-joints ours|sero] [--cheetah-joints ours|sero] [--cheetah-thigh DEG]
         [--cheetah-thigh-stiffness K] [--out FILE.json]

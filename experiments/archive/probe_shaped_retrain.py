@@ -26,11 +26,11 @@ the paper scores retraining: in the unshaped recovery env, `--score-envs` episod
 steps, deterministic actions, the reward zeroed in OOD states; with the returned fraction and
 the ratio of that score to pi_pre's normal-env eval return (pretrained.json).
 
-    python experiments/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
+    python experiments/archive/probe_shaped_retrain.py [--env halfcheetah] [--shaping 0 1]
         [--methods sac] [--num-envs 16] [--total-env-steps 200000] [--episode-length 200]
         [--score-envs 32] [--seed 0] [--num-seeds 1] [--pretrained DIR] [--out FILE.json]
-    python experiments/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
-    python experiments/probe_shaped_retrain.py --seed-table FILE.json ...   # scores over seeds
+    python experiments/archive/probe_shaped_retrain.py --table FILE.json ...   # the Markdown table
+    python experiments/archive/probe_shaped_retrain.py --seed-table FILE.json ...   # scores over seeds
 
 `--pretrained DIR` retrains from another pi_pre than the shipped one: a training run's
 `pretrained/` (its networks, normal-env eval return and anchor set); the tables then name it.
@@ -292,7 +292,7 @@ def main():
         return
     # The CLI's revision helper, over the whole checkout (this script and the library):
     # "-dirty" when tracked code differs from HEAD, so the hash alone would not name it.
-    rev = cli.git_revision(pathlib.Path(__file__).resolve().parents[1])
+    rev = cli.git_revision(pathlib.Path(__file__).resolve().parents[2])
     result = {"args": vars(args), "git": rev, "device": jax.devices()[0].device_kind,
               "host": platform.node(),
               "runs": [r for s in args.shaping for m in args.methods for r in run(s, m, args)]}

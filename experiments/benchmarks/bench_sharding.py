@@ -1,8 +1,8 @@
 """What the sharded code path costs: the same run with and without a device mesh, one process.
 
-    python3 experiments/bench_sharding.py --out $OUT/sharding.json            # one GPU
-    python3 experiments/bench_sharding.py --devices 2 --out $OUT/sharding.json  # 2 GPUs
-    XLA_FLAGS=--xla_force_host_platform_device_count=2 python experiments/bench_sharding.py \
+    python3 experiments/benchmarks/bench_sharding.py --out $OUT/sharding.json            # one GPU
+    python3 experiments/benchmarks/bench_sharding.py --devices 2 --out $OUT/sharding.json  # 2 GPUs
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python experiments/benchmarks/bench_sharding.py \
         --size demo --devices 2 --chunks 3 --out /tmp/sharding.json           # CPU smoke test
 
 For the preset config of --env / --phase / --size, it builds the trainer twice: the plain path

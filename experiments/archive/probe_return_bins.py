@@ -15,9 +15,9 @@ buffer and return range:
 `--label-ood-value critic` bootstraps the labels with the critic's value at OOD next states too
 (what the trainer did before session 8; the default is 0 there, `retrain.label_ood_value`).
 
-    python experiments/probe_return_bins.py --out return-bins.json
-    python experiments/probe_return_bins.py --return-range anchor_set --out return-bins-anchor.json
-    python experiments/probe_return_bins.py --label-ood-value critic --out return-bins-critic.json
+    python experiments/archive/probe_return_bins.py --out return-bins.json
+    python experiments/archive/probe_return_bins.py --return-range anchor_set --out return-bins-anchor.json
+    python experiments/archive/probe_return_bins.py --label-ood-value critic --out return-bins-critic.json
 """
 
 from __future__ import annotations

@@ -37,8 +37,8 @@ OOD states whose next state is back in distribution: the last step of a turn-ove
 trainer's KL counted these until session 6, because it weighted states by the buffer's `ood`
 flag, which is the next state's; it now uses `Transition.obs_ood`.
 
-    python experiments/probe_kl_balance.py RUN_DIR [RUN_DIR ...] [--envs 128] [--out F.json]
-    python experiments/probe_kl_balance.py RUN_DIR/policies/chunk_00001 ...   # a snapshot
+    python experiments/archive/probe_kl_balance.py RUN_DIR [RUN_DIR ...] [--envs 128] [--out F.json]
+    python experiments/archive/probe_kl_balance.py RUN_DIR/policies/chunk_00001 ...   # a snapshot
                                                             # of a run with --policy-every
 """
 

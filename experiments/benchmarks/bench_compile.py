@@ -1,7 +1,7 @@
 """How long each program of a run takes to compile: where the time to the first training step goes.
 
-    python3 experiments/bench_compile.py --out $OUT/compile.json            # one GPU, Ant, full
-    python experiments/bench_compile.py --env hopper --size demo --variants train_sac \
+    python3 experiments/benchmarks/bench_compile.py --out $OUT/compile.json            # one GPU, Ant, full
+    python experiments/benchmarks/bench_compile.py --env hopper --size demo --variants train_sac \
         --out /tmp/compile.json                                             # CPU smoke test
 
 The CLI compiles init (`Trainer.start`: networks, the anchor set, an empty buffer; no

@@ -1,7 +1,7 @@
 """Where one training iteration's time goes: each stage timed on its own, and whole chunks.
 
-    python3 experiments/profile_step.py --out $OUT/profile.json                  # one GPU, Ant
-    python experiments/profile_step.py --env hopper --size demo --iterations 4 \
+    python3 experiments/benchmarks/profile_step.py --out $OUT/profile.json                  # one GPU, Ant
+    python experiments/benchmarks/profile_step.py --env hopper --size demo --iterations 4 \
         --repeats 2 --out /tmp/profile.json                                       # CPU smoke test
 
 For each variant (--variants; default: the training phase's plain SAC, and retraining with
@@ -167,7 +167,7 @@ def main(argv=None):
     a = p.parse_args(argv)
 
     result = {"device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
-              "command": "python3 experiments/profile_step.py " + " ".join(argv or __import__("sys").argv[1:]),
+              "command": "python3 experiments/benchmarks/profile_step.py " + " ".join(argv or __import__("sys").argv[1:]),
               "variants": {}}
     for name in a.variants:
         result["variants"][name] = profile_variant(name, a)

@@ -1,5 +1,5 @@
 """How closely a task's MJX step follows native MuJoCo at the model file's own solver settings,
-per MJX solver setting: `python experiments/probe_mjx_solver.py --env hopper --model sero
+per MJX solver setting: `python experiments/archive/probe_mjx_solver.py --env hopper --model sero
 --solver 100,50 4,4 8,8 --out solver.json`. From the recovery spawn and from a normal reset,
 under one fixed uniform random action sequence, it prints the max |qpos| error at a few env
 steps (CPU, 3 to 8 minutes a task for 5 settings; --x64 runs MJX in float64)."""
