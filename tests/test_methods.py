@@ -34,7 +34,7 @@ def test_no_module_but_methods_compares_a_method_name():
     compare = re.compile(rf"""(==|!=)\s*["']({names})["']|["']({names})["']\s*(==|!=)"""
                          rf"""|method\s+(not\s+)?in\s+\(""")
     found = [f"{path.name}:{i}: {line.strip()}"
-             for path in sorted(PACKAGE.glob("*.py")) if path.name != "methods.py"
+             for path in sorted(PACKAGE.rglob("*.py")) if path.name != "methods.py"
              for i, line in enumerate(path.read_text().splitlines(), 1)
              if "method" in line and compare.search(line)]
     assert not found, "\n".join(found)

@@ -9,8 +9,8 @@ transitions into the device replay buffer, samples `grad_updates_per_iteration` 
 once and scans the SAC update over them. A *chunk* is `iterations_per_chunk` iterations
 (a `lax.scan`) followed by an evaluation; the host sees the run only between chunks (progress,
 metrics CSV, checkpoints). `make_trainer` exposes `init` and `run_chunk` for that loop; the CLI
-is `python -m srlar_jax.train` (see `main`). The CLI starts a run with `start` (no physics)
-and runs the replay prefill as the chunk program's first call (`run_chunk(rs, prefill)` with a
+is `python -m srlar_jax.train` (`__main__.py` runs `cli.main`). The CLI starts a run with `start`
+(no physics) and runs the replay prefill as the chunk program's first call (`run_chunk(rs, prefill)` with a
 traced flag), so the physics step and the update are compiled once, in one program.
 """
 
@@ -77,7 +77,7 @@ class RunState:
 
 class Stages(NamedTuple):
     """The pieces of one training iteration, as `run_chunk` calls them (one seed), for timing
-    each apart (experiments/profile_step.py)."""
+    each apart (experiments/benchmarks/profile_step.py)."""
     collect: Callable  # (sac_state, env_state, episodes, start, key) -> (env_state, episodes, trs, finished)
     store: Callable  # (sac_state, rstate, sstate, buf, trs, key) -> (sac_state, rstate, sstate, buf)
     sample: Callable  # (buf, key) -> grad_updates_per_iteration batches, stacked
@@ -379,7 +379,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         states, held prefill actions, sums of the update's and the finished episodes' metrics)."""
         rs, start, held, sums = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
-        # The scopes name the stages in a profile's kernels (experiments/trace_chunk.py).
+        # The scopes name the stages in a profile's kernels (experiments/benchmarks/trace_chunk.py).
         with jax.named_scope("collect"):
             env_state, episodes, trs, fin, held = collect(
                 rs.sac, rs.env_state, episodes=rs.episodes, start=start, key=k_col,
@@ -661,11 +661,3 @@ def compiled_chunk_parts(trainer: Trainer, layout=None):
             _jit_over_seeds(trainer, trainer.evaluate_chunk,
                             (None if state is None else state.sac, keys), keys))
 
-
-def main(argv=None):  # pragma: no cover - thin wrapper, tested through a subprocess
-    from srlar_jax import cli
-    return cli.main(argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
