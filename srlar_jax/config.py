@@ -89,6 +89,9 @@ class RetrainConfig:
     """Gradient update of retraining (>= 0) from which the KL of Eq. 3 is on; before it the actor
     loss is SAC's alone (the KL is still logged). 0: the paper's method. See
     docs/design-notes.md."""
+    kl_log_std_floor: float = -5.0
+    """Eq. 3's KL is computed with both log-stds floored here (a flipped state can make pi_pre
+    near-deterministic: docs/design-notes.md)."""
     load_critic: bool = False
     """Load pi_pre's critic (and target critic) too; False starts the critic fresh, as SeRO's
     retraining does (the paper protocol). The actor is always pi_pre's."""
@@ -351,16 +354,12 @@ def validate(c: Config) -> None:
     _require_in(s, "discount", 0.0, 1.0, "sac.")
     _require_in(s, "tau", 0.0, 1.0, "sac.")
     _require_finite(s, ("reward_scaling",), "sac.")
-    for k in ("target_entropy_scale", "log_std_min", "log_std_max", "kl_log_std_floor"):
+    for k in ("target_entropy_scale", "log_std_min", "log_std_max"):
         v = getattr(s, k)
         _require(_is_number(v) and math.isfinite(v), f"sac.{k}", f"must be a finite number, got {v!r}")
     _require(s.log_std_min < s.log_std_max, "sac.log_std_min",
              f"must be < log_std_max ({s.log_std_max}), got {s.log_std_min}")
     _require_widths(s, ("policy_hidden", "critic_hidden"), "sac.")
-    _require(s.kl_beta == 0.0, "sac.kl_beta",
-             "is set by the trainer from retrain.kl_beta and the method; leave it at 0")
-    _require(s.kl_start_update == 0, "sac.kl_start_update",
-             "is set by the trainer from retrain.kl_start_update; leave it at 0")
     r = c.retrain
     _require(r.method in METHODS, "retrain.method", f"must be one of {', '.join(METHODS)}, got {r.method!r}")
     if r.methods:
@@ -383,6 +382,8 @@ def validate(c: Config) -> None:
              f"got {r.encoder_update_every}")
     _require(_is_int(r.kl_start_update) and r.kl_start_update >= 0, "retrain.kl_start_update",
              f"must be an integer >= 0, got {r.kl_start_update!r}")
+    _require(_is_number(r.kl_log_std_floor) and math.isfinite(r.kl_log_std_floor),
+             "retrain.kl_log_std_floor", f"must be a finite number, got {r.kl_log_std_floor!r}")
     _require(_is_int(r.num_positive_bins) and 1 <= r.num_positive_bins < r.num_bins, "retrain.num_positive_bins",
              f"must be in [1, num_bins - 1] = [1, {r.num_bins - 1}], got {r.num_positive_bins}")
     _require_finite(r, ("kl_beta", "aux_alpha", "lambda1", "lambda2"), "retrain.", allow_zero=True)
@@ -391,13 +392,8 @@ def validate(c: Config) -> None:
     _require_finite(r.sero, ("aux_coef", "consol_coef"), "retrain.sero.", allow_zero=True)
     _require_in(r.sero, "dropout", 0.0, 1.0, "retrain.sero.", hi_open=True)
     _require_ints(r.sero, ("num_passes",), "retrain.sero.", minimum=2)
-    _require(s.actor_dropout == 0.0 and s.consolidation_coef == 0.0, "sac.actor_dropout",
-             "sac.actor_dropout and sac.consolidation_coef are set by the trainer for method "
-             "sero (from retrain.sero); leave them at 0")
     _require_choices(r, ("kl_where", "return_label", "label_critic", "label_ood_value", "return_range",
                          "aux_reward_where", "distance", "pairs"), "retrain.")
-    _require(s.kl_where == "in_distribution", "sac.kl_where",
-             "is set by the trainer from retrain.kl_where; leave it at in_distribution")
 
 
 def detect_size() -> Size:

@@ -86,14 +86,13 @@ class LoadedPolicy:
     model: str = "brax"  # the env model it was trained on
 
 
-def sac_config_from_dict(d: dict | None, dropout: float = 0.0) -> SACConfig:
+def sac_config_from_dict(d: dict | None) -> SACConfig:
     """A `SACConfig` from its `dataclasses.asdict` form (config.json, pretrained.json): lists
-    become tuples, fields this version does not know are ignored, missing ones default.
-    `dropout` sets the actor's dropout (SeRO's actor; the trainer sets it, not the config)."""
+    become tuples, fields this version does not know are ignored, missing ones default."""
     d = dict(d or {})
     names = {f.name for f in dataclasses.fields(SACConfig)}
-    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
-    return dataclasses.replace(SACConfig(**kw), actor_dropout=float(dropout))
+    return SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
+                        if k in names})
 
 
 def _sero_dropout(retrain: dict | None) -> float:
@@ -140,9 +139,9 @@ def load_run_policy(run_dir, seed_index: int = 0, env_name: str | None = None) -
     method = (cfg.get("retrain") or {}).get("method", "srlar")
     model = cfg.get("model", "brax")  # runs from before the model switch ran on brax
     dropout = _sero_dropout(cfg.get("retrain")) if methods.is_sero(method) else 0.0
-    sac_config = sac_config_from_dict(cfg.get("sac"), dropout)
+    sac_config = sac_config_from_dict(cfg.get("sac"))
     obs_size, action_size = _env_sizes(env_name, model)
-    sac = make_sac(obs_size, action_size, sac_config)
+    sac = make_sac(obs_size, action_size, sac_config, dropout)
     try:
         shapes = checkpoint.saved_shapes(policy_dir)
     except checkpoint.CheckpointError as e:
@@ -206,8 +205,8 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
                             f"{', '.join(envs.known_envs())}")
     method = meta.get("method", "srlar")
     model = checkpoint.pretrained_model(meta)
-    sac_config = sac_config_from_dict(meta.get("sac"),
-                                      _sero_dropout(None) if methods.is_sero(method) else 0.0)
+    sac_config = sac_config_from_dict(meta.get("sac"))
+    dropout = _sero_dropout(None) if methods.is_sero(method) else 0.0
     obs_size, action_size = _env_sizes(env_name, model)
     try:
         tree, meta = checkpoint.load_pretrained_dir(path, env_name, obs_size, action_size,
@@ -217,7 +216,7 @@ def load_pretrained_policy(source, env_name: str | None = None, model: str = "se
     ret = meta.get("eval/return")
     where = "normal-env" if meta.get("phase", "train") == "train" else "OOD-spawn"
     note = f", {where} eval return {ret:.1f}" if isinstance(ret, (int, float)) else ""
-    return LoadedPolicy(env_name, make_sac(obs_size, action_size, sac_config),
+    return LoadedPolicy(env_name, make_sac(obs_size, action_size, sac_config, dropout),
                         jax.tree.map(jnp.asarray, tree["policy_params"]),
                         jax.tree.map(jnp.asarray, tree["normalizer"]),
                         f"{path} (pretrained, phase {meta.get('phase', '?')}{note})",

@@ -5,8 +5,8 @@
 - Return labels: Z^pi(s, a) of every collected transition (`abstraction.returns_to_go`,
   bootstrapped with the target critic) and the running return range.
 - The step: Eq. 2's auxiliary reward from the anchor-sampling kernel is added to the batch's
-  reward, SAC updates with the KL term of Eq. 3 (set in its config), and the encoder and
-  discriminator take one step on Eq. 1.
+  reward, SAC updates with the KL term of Eq. 3 as its actor term (`kl_term`; SeRO's
+  consolidation for method sero), and the encoder and discriminator take one step on Eq. 1.
 
 `make_retrainer(config, train_env, sac, anchor_set)` returns the pure functions; the method
 switch of `RetrainConfig` decides which parts run, on one code path. The anchor set is the one
@@ -23,10 +23,55 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from srlar_jax import abstraction, aux_reward, envs, networks, replay
+from srlar_jax import abstraction, aux_reward, envs, methods, networks, replay, sero
 from srlar_jax.config import Config
 from srlar_jax.replay import Transition
-from srlar_jax.sac import SAC, SACState
+from srlar_jax.sac import SAC, ActorTerm, SACState
+
+
+def kl_term(sac: SAC, beta: float, where: str = "in_distribution", start_update: int = 0,
+            log_std_floor: float = -5.0, kl_states=None, weight=None) -> ActorTerm:
+    """Eq. 3 as SAC's actor term: beta * KL(pi(.|s) || pi_pre(.|s)), pi_pre the state's frozen
+    reference policy, averaged over the batch's states with obs_ood == 0 (`where`
+    "in_distribution"), all of them ("everywhere"), or the raw states `kl_states`
+    ("anchor_set"; required then, refused otherwise). Both log-stds are floored at
+    `log_std_floor`. The term is off (its KL still logged) before update `start_update`, and
+    scaled by `weight` (e.g. a seed's traced 0 or 1) where given."""
+    if (where == "anchor_set") != (kl_states is not None):
+        raise ValueError("kl_term(where='anchor_set') takes the KL's states as kl_states; "
+                         + ("pass them" if kl_states is None else
+                            f"where={where!r} uses the batch's states: pass none"))
+
+    def prepare(state: SACState, batch: Transition, key):
+        if where == "anchor_set":
+            kl_obs = sac.normalize(state.normalizer, kl_states)
+            ref_mean, ref_log_std, w = jax.lax.stop_gradient((*sac.actor.apply(
+                state.reference_policy_params,
+                sac.normalize(state.reference_normalizer, kl_states)),
+                jnp.ones(kl_states.shape[0])))
+        else:
+            # The states the policy acts in: obs_ood (batch.ood is the next state's, which
+            # would count the last OOD step of every turn-over and leave out every fall).
+            ref_obs = sac.normalize(state.reference_normalizer, batch.obs)
+            w = (1.0 - batch.obs_ood if where == "in_distribution"
+                 else jnp.ones_like(batch.obs_ood))
+            ref_mean, ref_log_std, w = jax.lax.stop_gradient(
+                (*sac.actor.apply(state.reference_policy_params, ref_obs), w))
+        scale = (state.num_updates >= start_update).astype(jnp.float32)
+        if weight is not None:
+            scale = scale * weight
+
+        def term(policy_params, mean, log_std):
+            floor = lambda ls: jnp.maximum(ls, log_std_floor)  # noqa: E731
+            if where == "anchor_set":
+                mean, log_std = sac.losses.dist(policy_params, kl_obs, None)
+            kl_s = networks.gaussian_kl(mean, floor(log_std), ref_mean, floor(ref_log_std))
+            kl = jnp.sum(w * kl_s) / jnp.maximum(jnp.sum(w), 1.0)
+            return scale * beta * kl, {"kl_to_pretrained": kl}
+
+        return key, term
+
+    return prepare
 
 
 @struct.dataclass
@@ -147,6 +192,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         encoder, discriminator, r.lambda1, r.lambda2, r.distance)
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
+    use_kl = r.uses_kl and r.kl_beta > 0
+    consolidate = methods.is_sero(r.method) and r.sero.consol_coef > 0
 
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)
@@ -263,8 +310,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
 
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key,
                train_encoder: bool = True):
-        """One retraining step: r_aux into the batch (Eq. 2), SAC (+ Eq. 3 via its config),
-        the encoder on Eq. 1. With `train_encoder` False (a Python bool: the step of
+        """One retraining step: r_aux into the batch (Eq. 2), SAC with its actor term (Eq. 3,
+        or SeRO's consolidation), the encoder on Eq. 1. With `train_encoder` False (a Python bool: the step of
         `retrain.encoder_update_every` that is not the first of its group) the encoder and
         the discriminator are left as they are and r_aux comes from a forward pass alone;
         the keys are drawn as with it, so the same batch gets the same anchors and r_aux."""
@@ -328,17 +375,22 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
                 "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
                 **enc_metrics}
-        kl_states = None
-        if sac.config.kl_beta > 0 and sac.config.kl_where == "anchor_set":
-            # Eq. 3 over pi_pre's own normal-env states: batch_size rows of the anchor set.
-            k_kl, key = jax.random.split(key)
-            aset = rstate.anchor_set
-            kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
-                                                    aset.obs.shape[0])]
+        actor_term = None
+        if use_kl:
+            kl_states = None
+            if r.kl_where == "anchor_set":
+                # Eq. 3 over pi_pre's own normal-env states: batch_size rows of the anchor set.
+                k_kl, key = jax.random.split(key)
+                aset = rstate.anchor_set
+                kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
+                                                        aset.obs.shape[0])]
+            actor_term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update,
+                                 r.kl_log_std_floor, kl_states,
+                                 None if rstate.switches is None else rstate.switches[1])
+        elif consolidate:
+            actor_term = sero.consolidation_term(sac, r.sero.consol_coef)
         with jax.named_scope("sac_update"):
-            sac_state, sac_metrics = sac.update(
-                sac_state, batch, key, kl_states,
-                None if rstate.switches is None else rstate.switches[1])
+            sac_state, sac_metrics = sac.update(sac_state, batch, key, actor_term)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
     return Retrainer(init, label_returns, label_episodes, observe_returns, update, aux_rewards,

@@ -7,14 +7,16 @@ Applications"). Everything a step needs is in one `SACState`; the step is
     state, metrics = update(state, batch, key)
 
 and is usable from any JAX code: build it with `make_sac(obs_size, action_size, config)`.
-`batch` is a `replay.Transition` with a leading batch axis.
+`batch` is a `replay.Transition` with a leading batch axis. The one hook is `actor_term`: an
+extra term of the actor loss (Eq. 3's KL in `retrain.kl_term`, SeRO's consolidation in
+`sero.consolidation_term`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, Literal, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,29 +57,6 @@ class SACConfig:
     """Upper clip of the actor's log standard deviation."""
     normalize_observations: bool = True
     """Normalise observations by running mean / std before every network."""
-    kl_beta: float = 0.0
-    """beta of SRL-AR's Eq. 3: weight of KL(pi(.|s) || pi_pre(.|s)) in the actor loss, pi_pre
-    being the frozen reference policy in the state; 0 switches the term off."""
-    kl_where: Literal["in_distribution", "everywhere", "anchor_set"] = "in_distribution"
-    """Which states the KL term averages over: the batch's with `obs_ood == 0` (the state the
-    policy acts in is in distribution), all of the batch's, or "anchor_set": the states passed
-    to `update` as `kl_states` (the trainer passes pi_pre's own normal-env states, a fresh draw
-    from its anchor set each update), none of the batch's."""
-    kl_start_update: int = 0
-    """The KL term enters the actor loss from this gradient update on (`num_updates >=
-    kl_start_update`); before, its weight is 0 (the KL is still computed and logged). 0: from
-    the first update. Set by the trainer from retrain.kl_start_update."""
-    actor_dropout: float = 0.0
-    """Dropout after each hidden layer of the actor, active when acting and updating (SeRO's
-    actor; the trainer sets it from retrain.sero for method sero, 0 otherwise)."""
-    consolidation_coef: float = 0.0
-    """c_consol of SeRO's uncertainty-aware policy consolidation, (1 - u(s)) * (-c_consol *
-    log pi(a_orig | s)) in the actor loss, a_orig ~ the frozen reference policy; 0 switches it
-    off (set by the trainer for method sero)."""
-    kl_log_std_floor: float = -5.0
-    """The KL of Eq. 3 is computed with both log-stds floored here. Out of distribution a
-    pretrained policy can be near-deterministic (measured on the shipped Ant, flipped:
-    log-std ~ -19 per dimension, KL ~ 1e12 unfloored), which would swamp the actor loss."""
 
 
 @struct.dataclass
@@ -91,8 +70,9 @@ class SACState:
     alpha_opt_state: optax.OptState
     normalizer: networks.RunningStats
     num_updates: jax.Array
-    # The frozen pretrained policy pi_pre of Eq. 3 and the normaliser it was trained with. At
-    # init they are copies of the fresh policy (the KL term is then 0); retraining sets them.
+    # The frozen pretrained policy (pi_pre of Eq. 3, SeRO's pi_orig) and the normaliser it was
+    # trained with, for an actor term. At init they are copies of the fresh policy; retraining
+    # sets them.
     reference_policy_params: dict
     reference_normalizer: networks.RunningStats
 
@@ -108,6 +88,14 @@ class SAC(NamedTuple):
     actor: networks.Actor
     critic: networks.TwinCritic
     config: SACConfig
+    actor_dropout: float = 0.0
+
+
+# An extra term of the actor loss, SAC's one hook: `actor_term(state, batch, key)` runs after the
+# critic's step, outside the gradient, and returns (key, term), having drawn what it needs from
+# the actor's `key`; `term(policy_params, mean, log_std) -> (loss, metrics)` is added to the
+# actor loss, (mean, log_std) being pi's at the batch's states.
+ActorTerm = Callable[["SACState", Transition, jax.Array], tuple[jax.Array, Callable]]
 
 
 class Losses(NamedTuple):
@@ -117,23 +105,23 @@ class Losses(NamedTuple):
     dist: Callable  # (policy_params, obs, dropout_key=None) -> (mean, log_std)
 
 
-def _dropout_split(config: SACConfig, key):
+def _dropout_split(actor_dropout: float, key):
     """(sampling key, dropout key): the second is None without actor dropout, so plain SAC's
     random streams do not depend on the dropout option."""
-    return tuple(jax.random.split(key)) if config.actor_dropout > 0 else (key, None)
+    return tuple(jax.random.split(key)) if actor_dropout > 0 else (key, None)
 
 
 def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACConfig,
-                target_entropy: float) -> Losses:
+                target_entropy: float, actor_dropout: float = 0.0) -> Losses:
     """The three SAC losses as pure functions of (params, ..., batch, key)."""
 
     def dist(policy_params, obs, key=None):
         """(mean, log_std) of pi(.|obs); a dropout actor draws its masks from `key`."""
-        if config.actor_dropout > 0 and key is not None:
+        if actor_dropout > 0 and key is not None:
             return actor.apply(policy_params, obs, deterministic=False, rngs={"dropout": key})
         return actor.apply(policy_params, obs)
 
-    split = functools.partial(_dropout_split, config)
+    split = functools.partial(_dropout_split, actor_dropout)
 
     def critic_loss(q_params, target_q_params, policy_params, alpha, batch: Transition,
                     obs, next_obs, key):
@@ -150,34 +138,17 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
         err = q - target[..., None]
         return 0.5 * jnp.mean(jnp.sum(err**2, axis=-1)), {"q_mean": jnp.mean(q)}
 
-    def actor_loss(policy_params, q_params, alpha, obs, key, reference=None,
-                   consolidation=None, kl_scale=1.0):
-        """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus
-        kl_scale * beta * KL(pi(.|s) || pi_pre(.|s)) (Eq. 3) when `reference` = (mean, log_std,
-        weight[, kl_obs]): pi_pre's distribution per state and the state's weight in the KL's
-        mean, over `obs` or, given, over the (normalised) states `kl_obs` (`kl_scale` switches
-        the term off by update count; the KL is logged either way); plus SeRO's
-        E[(1 - u(s)) * -c_consol * log pi(a_orig|s)] when `consolidation` = (pre-tanh a_orig,
-        1 - u(s))."""
+    def actor_loss(policy_params, q_params, alpha, obs, key, term=None):
+        """E[alpha log pi(a|s) - min Q(s, a)], a ~ pi(.|s) reparameterised, plus the loss of
+        `term(policy_params, mean, log_std)` where given (an `ActorTerm`'s)."""
         key, k_drop = split(key)
         mean, log_std = dist(policy_params, obs, k_drop)
         action, logp = networks.sample_tanh_gaussian(key, mean, log_std)
         q = jnp.min(critic.apply(q_params, obs, action), axis=-1)
         loss, aux = jnp.mean(alpha * logp - q), {"entropy": -jnp.mean(logp)}
-        if reference is not None:
-            floor = lambda ls: jnp.maximum(ls, config.kl_log_std_floor)
-            ref_mean, ref_log_std, weight = reference[:3]
-            pi_mean, pi_log_std = mean, log_std
-            if len(reference) == 4:  # the KL's own states (kl_where="anchor_set")
-                pi_mean, pi_log_std = dist(policy_params, reference[3], None)
-            kl_s = networks.gaussian_kl(pi_mean, floor(pi_log_std), ref_mean, floor(ref_log_std))
-            kl = jnp.sum(weight * kl_s) / jnp.maximum(jnp.sum(weight), 1.0)
-            loss, aux = loss + kl_scale * config.kl_beta * kl, {**aux, "kl_to_pretrained": kl}
-        if consolidation is not None:
-            u_orig, certainty = consolidation
-            nll = -networks.tanh_gaussian_log_prob(u_orig, mean, log_std)
-            upc = jnp.mean(certainty * config.consolidation_coef * nll)
-            loss, aux = loss + upc, {**aux, "consolidation": upc}
+        if term is not None:
+            extra, extra_aux = term(policy_params, mean, log_std)
+            loss, aux = loss + extra, {**aux, **extra_aux}
         return loss, aux
 
     def alpha_loss(log_alpha, policy_params, obs, key):
@@ -191,12 +162,15 @@ def make_losses(actor: networks.Actor, critic: networks.TwinCritic, config: SACC
     return Losses(critic_loss, actor_loss, alpha_loss, dist)
 
 
-def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -> SAC:
+def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig(),
+             actor_dropout: float = 0.0) -> SAC:
+    """SAC's pure functions; `actor_dropout` puts dropout after each hidden layer of the actor,
+    on when acting and updating (SeRO's actor)."""
     actor = networks.Actor(action_size, tuple(config.policy_hidden), config.log_std_min,
-                           config.log_std_max, config.actor_dropout)
+                           config.log_std_max, actor_dropout)
     critic = networks.TwinCritic(tuple(config.critic_hidden))
     target_entropy = -config.target_entropy_scale * action_size
-    losses = make_losses(actor, critic, config, target_entropy)
+    losses = make_losses(actor, critic, config, target_entropy, actor_dropout)
     policy_opt = optax.adam(config.learning_rate)
     q_opt = optax.adam(config.learning_rate)
     alpha_opt = optax.adam(config.alpha_learning_rate)
@@ -217,17 +191,10 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         """The networks' input: obs normalised by `normalizer`, if the config says so."""
         return normalizer.normalize(obs) if config.normalize_observations else obs
 
-    def update(state: SACState, batch: Transition, key, kl_states=None, kl_weight=None
+    def update(state: SACState, batch: Transition, key, actor_term: ActorTerm | None = None
                ) -> tuple[SACState, dict]:
-        """One gradient step of critic, actor and temperature, then the target update.
-        `kl_states` (raw observations, (M, obs_size)): the states of the KL term when
-        `kl_where="anchor_set"`, required then and refused otherwise. `kl_weight` (a traced
-        0 or 1, e.g. per seed): multiplies the KL term; None leaves it as the config says."""
-        if config.kl_beta > 0 and (config.kl_where == "anchor_set") != (kl_states is not None):
-            raise ValueError(
-                "kl_where='anchor_set' takes the KL's states from update(..., kl_states=...); "
-                + ("pass them" if kl_states is None else
-                   f"kl_where={config.kl_where!r} uses the batch's states: pass none"))
+        """One gradient step of critic, actor (plus `actor_term`'s loss, if given) and
+        temperature, then the target update."""
         k_q, k_pi, k_alpha = jax.random.split(key, 3)
         obs = normalize(state.normalizer, batch.obs)
         next_obs = normalize(state.normalizer, batch.next_obs)
@@ -239,36 +206,11 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         q_updates, q_opt_state = q_opt.update(q_grads, state.q_opt_state)
         q_params = optax.apply_updates(state.q_params, q_updates)
 
-        # What the frozen reference policy (pi_pre, SeRO's pi_orig) sees, if a term needs it.
-        if config.kl_beta > 0 or config.consolidation_coef > 0:
-            ref_obs = normalize(state.reference_normalizer, batch.obs)
-        reference = None
-        if config.kl_beta > 0:
-            # The states the policy acts in: obs_ood (batch.ood is the next state's, which
-            # would count the last OOD step of every turn-over and leave out every fall).
-            if config.kl_where == "anchor_set":
-                kl_obs = normalize(state.normalizer, kl_states)
-                reference = (*jax.lax.stop_gradient(actor.apply(
-                    state.reference_policy_params,
-                    normalize(state.reference_normalizer, kl_states))),
-                    jnp.ones(kl_states.shape[0]), kl_obs)
-            else:
-                weight = (1.0 - batch.obs_ood if config.kl_where == "in_distribution"
-                          else jnp.ones_like(batch.obs_ood))
-                reference = jax.lax.stop_gradient(
-                    (*actor.apply(state.reference_policy_params, ref_obs), weight))
-        consolidation = None
-        if config.consolidation_coef > 0:
-            # a_orig ~ the frozen original policy at s, its dropout active (as SeRO acts).
-            k_pi, k_orig, k_orig_drop = jax.random.split(k_pi, 3)
-            o_mean, o_log_std = losses.dist(state.reference_policy_params, ref_obs, k_orig_drop)
-            u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
-            consolidation = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
-        kl_scale = (state.num_updates >= config.kl_start_update).astype(jnp.float32)
-        if kl_weight is not None:
-            kl_scale = kl_scale * kl_weight
+        term = None
+        if actor_term is not None:
+            k_pi, term = actor_term(state, batch, k_pi)
         (pi_loss, pi_aux), pi_grads = jax.value_and_grad(losses.actor, has_aux=True)(
-            state.policy_params, q_params, alpha, obs, k_pi, reference, consolidation, kl_scale)
+            state.policy_params, q_params, alpha, obs, k_pi, term)
         pi_updates, policy_opt_state = policy_opt.update(pi_grads, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, pi_updates)
 
@@ -295,10 +237,10 @@ def make_sac(obs_size: int, action_size: int, config: SACConfig = SACConfig()) -
         evaluates with dropout on)."""
         k_drop = None
         if key is not None:
-            key, k_drop = _dropout_split(config, key)
+            key, k_drop = _dropout_split(actor_dropout, key)
         mean, log_std = losses.dist(policy_params, normalize(normalizer, obs), k_drop)
         if deterministic:
             return jnp.tanh(mean)
         return networks.sample_tanh_gaussian(key, mean, log_std)[0]
 
-    return SAC(init, update, policy, normalize, losses, actor, critic, config)
+    return SAC(init, update, policy, normalize, losses, actor, critic, config, actor_dropout)

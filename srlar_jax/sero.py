@@ -3,14 +3,14 @@
 Built from papers/sero-baseline-facts.md:
 
 - The actor has dropout after each hidden layer, on when acting and updating
-  (`SACConfig.actor_dropout`, set by the trainer for method "sero").
+  (`make_sac(..., actor_dropout=...)`, set by the trainer for method "sero").
 - u(s), MC dropout: `num_passes` stochastic passes of the actor trunk; var_j, the sample
   variance of hidden unit j of the last hidden layer; v_j = var_j / (m_j + 1e-10) with m_j the
   running element-wise maximum of var_j over the training phase (frozen for retraining);
   w_j = v_j / (sum_k v_k + 1e-10); u(s) = clip(sum_j w_j v_j, 0, 1).
 - Retraining: the stored reward is c_env * r + c_aux * (-u(s')) in OOD states, u from the
   frozen original actor at collection time, and u(s) is stored for the consolidation term
-  (1 - u(s)) * (-c_consol * log pi(a_orig | s)) of the actor loss (`SACConfig.consolidation_coef`).
+  (1 - u(s)) * (-c_consol * log pi(a_orig | s)) of the actor loss (`consolidation_term`).
 
 SeRO's code keeps m_j per call over whatever batch it is given (acting states and replay
 batches); here m_j is the maximum over every state the training phase acts in, from its
@@ -29,7 +29,7 @@ from flax import struct
 from srlar_jax import networks
 from srlar_jax.config import SeroConfig
 from srlar_jax.replay import Transition
-from srlar_jax.sac import SAC, SACState
+from srlar_jax.sac import SAC, ActorTerm, SACState
 
 # m_j before any state was seen: "very negative", as SeRO initialises it.
 VARIANCE_MAX_INIT = -1e10
@@ -52,6 +52,28 @@ def uncertainty(var: jax.Array, var_max: jax.Array) -> jax.Array:
     v = var / (var_max + 1e-10)
     w = v / (jnp.sum(v, axis=-1, keepdims=True) + 1e-10)
     return jnp.clip(jnp.sum(w * v, axis=-1), 0.0, 1.0)
+
+
+def consolidation_term(sac: SAC, consol_coef: float) -> ActorTerm:
+    """SeRO's uncertainty-aware policy consolidation as SAC's actor term:
+    E[(1 - u(s)) * c_consol * -log pi(a_orig | s)], a_orig drawn from the frozen original
+    policy (the reference policy) with its dropout on, u(s) the batch's `uncertainty`."""
+
+    def prepare(state: SACState, batch: Transition, key):
+        ref_obs = sac.normalize(state.reference_normalizer, batch.obs)
+        key, k_orig, k_orig_drop = jax.random.split(key, 3)
+        o_mean, o_log_std = sac.losses.dist(state.reference_policy_params, ref_obs, k_orig_drop)
+        u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
+        u_orig, certainty = jax.lax.stop_gradient((u_orig, 1.0 - batch.uncertainty))
+
+        def term(policy_params, mean, log_std):
+            nll = -networks.tanh_gaussian_log_prob(u_orig, mean, log_std)
+            upc = jnp.mean(certainty * consol_coef * nll)
+            return upc, {"consolidation": upc}
+
+        return key, term
+
+    return prepare
 
 
 @struct.dataclass

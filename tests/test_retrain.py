@@ -2,6 +2,7 @@
 metrics; each switch turns on exactly its parts."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -111,13 +112,31 @@ def test_pi_pre_stays_frozen_while_the_policy_moves(runs):
 
 
 def test_retrain_kl_settings_reach_the_sac_update():
-    # The trainer sets sac's KL fields from retrain (the user leaves sac's at their defaults).
-    for method, beta in (("kl_only", 0.3), ("sac", 0.0)):
-        cfg = _tiny(method)
-        cfg = dataclasses.replace(cfg, retrain=dataclasses.replace(
-            cfg.retrain, kl_beta=0.3, kl_start_update=7, kl_where="everywhere"))
-        sac = train.make_trainer(cfg, _pi_pre(cfg)).sac.config
-        assert (sac.kl_beta, sac.kl_start_update, sac.kl_where) == (beta, 7, "everywhere")
+    # The retraining step hands SAC Eq. 3 with retrain's beta, start and states as its actor
+    # term (kl_only, on from update kl_start_update), or no term (sac): its SAC step is SAC's
+    # own step with that term or without one.
+    from srlar_jax import retrain
+
+    fields = dict(kl_beta=0.3, kl_start_update=7, kl_where="everywhere")
+    key = jax.random.PRNGKey(5)
+    close = lambda a, b: jax.tree.map(  # noqa: E731
+        lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), a, b)
+    for method in ("kl_only", "sac"):
+        retrainer, state, rstate, batch, _ = _srlar_step_inputs(13, method=method, **fields)
+        sac = _srlar_parts(method=method, **fields)[2]
+        state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(99)).policy_params)
+        step, plain = jax.jit(retrainer.update), jax.jit(sac.update)
+        with_kl = jax.jit(functools.partial(sac.update,
+                                            actor_term=retrain.kl_term(sac, 0.3, "everywhere", 7)))
+        for n in (6, 7):
+            s = state.replace(num_updates=jnp.asarray(n, jnp.int32))
+            got, _, m = step(s, rstate, batch, key)
+            kl_on = method == "kl_only" and n >= 7
+            close(got.policy_params, (with_kl if kl_on else plain)(s, batch, key)[0].policy_params)
+            assert ("kl_to_pretrained" in m) == (method == "kl_only")
+            if kl_on:  # the term moved the policy
+                assert not np.allclose(jax.tree.leaves(got.policy_params)[0],
+                                       jax.tree.leaves(plain(s, batch, key)[0].policy_params)[0])
 
 
 def test_recover_phase_needs_pi_pre():
@@ -268,9 +287,9 @@ def test_kl_over_the_anchor_set_takes_its_states_from_the_anchor_set():
     from srlar_jax import networks, retrain
     from srlar_jax.sac import make_sac
 
-    cfg, env, _ = _srlar_parts(kl_where="anchor_set")
+    cfg, env, _ = _srlar_parts(kl_where="anchor_set", kl_beta=0.5)
     sac = make_sac(env.observation_size, env.action_size, dataclasses.replace(
-        cfg.sac, kl_beta=0.5, kl_where="anchor_set", normalize_observations=False))
+        cfg.sac, normalize_observations=False))
     s0 = jax.random.normal(jax.random.PRNGKey(5), (env.observation_size,))
     saved = retrain.AnchorSet(jnp.tile(s0, (6, 1)), jnp.zeros((6, env.action_size)),
                               jnp.linspace(-1.0, 1.0, 6))
@@ -572,24 +591,22 @@ def test_pairs_change_only_the_encoders_step():
 
 
 def _methods_step_inputs(seed):
-    """`_srlar_step_inputs` with retrain.methods set and the KL of Eq. 3 on (beta 0.1) in the
-    retrainer's SAC, as the trainer builds it: (retrainer, SAC, plain SAC without the KL,
-    sac state, retrain state, batch, ood)."""
+    """`_srlar_step_inputs` with retrain.methods set (srlar's program, the KL of Eq. 3 at beta
+    0.1): (retrainer, SAC, Eq. 3's actor term as the program's, sac state, retrain state,
+    batch, ood)."""
     from srlar_jax import retrain
-    from srlar_jax.sac import make_sac
 
     _, state, rstate, batch, ood = _srlar_step_inputs(seed)
-    base, env, _ = _srlar_parts()
+    base, env, sac = _srlar_parts()
     cfg = dataclasses.replace(base, num_seeds=4, retrain=dataclasses.replace(
         base.retrain, methods=("srlar", "aux_only", "kl_only", "sac")))
-    kl_sac = make_sac(env.observation_size, env.action_size,
-                      dataclasses.replace(cfg.sac, kl_beta=cfg.retrain.kl_beta))
-    plain = make_sac(env.observation_size, env.action_size, cfg.sac)
-    retrainer = retrain.make_retrainer(cfg, env, kl_sac, rstate.anchor_set)
+    r = cfg.retrain
+    kl = retrain.kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor)
+    retrainer = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
     assert retrainer.init(state, jax.random.PRNGKey(2)).switches.tolist() == [1.0, 1.0]
     # pi_pre apart from the policy, so that the KL and its gradient are not 0.
-    state = state.replace(reference_policy_params=plain.init(jax.random.PRNGKey(99)).policy_params)
-    return retrainer, kl_sac, plain, state, rstate, batch, ood
+    state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(99)).policy_params)
+    return retrainer, sac, kl, state, rstate, batch, ood
 
 
 def test_a_seeds_method_switches_its_aux_reward_and_kl():
@@ -597,12 +614,13 @@ def test_a_seeds_method_switches_its_aux_reward_and_kl():
     # step equals SAC's own step on the batch its method would see: the reward with r_aux
     # where the next state is OOD (srlar, aux_only) or without, the actor loss with the KL
     # (srlar, kl_only) or without; the key is the one the step hands SAC.
-    retrainer, kl_sac, plain, state, rstate, batch, ood = _methods_step_inputs(11)
+    retrainer, sac, kl, state, rstate, batch, ood = _methods_step_inputs(11)
     key = jax.random.PRNGKey(6)
     step = jax.jit(retrainer.update)
     k_anchor, _, _, k_sac = jax.random.split(key, 4)
     r_aux = retrainer.aux_rewards(state, rstate, batch, batch.obs, batch.action, k_anchor)
-    sac_steps = {True: jax.jit(kl_sac.update), False: jax.jit(plain.update)}
+    sac_steps = {True: jax.jit(functools.partial(sac.update, actor_term=kl)),
+                 False: jax.jit(sac.update)}
     policies = []
     for method in methods.SRLAR_PROGRAM:
         aux_on, kl_on = methods.get(method).switches
@@ -621,11 +639,11 @@ def test_a_seeds_method_switches_its_aux_reward_and_kl():
 
 def test_srlars_switches_on_leave_its_step_as_it_is_without_methods():
     # A srlar seed of a retrain.methods run takes, bit for bit, the step of a srlar run.
-    retrainer, kl_sac, _, state, rstate, batch, _ = _methods_step_inputs(12)
+    retrainer, sac, _, state, rstate, batch, _ = _methods_step_inputs(12)
     from srlar_jax import retrain
 
     cfg, env, _ = _srlar_parts()
-    alone = retrain.make_retrainer(cfg, env, kl_sac, rstate.anchor_set)
+    alone = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
     key = jax.random.PRNGKey(8)
     got = retrainer.update(state, rstate.replace(switches=jnp.ones(2)), batch, key)
     want = alone.update(state, rstate.replace(switches=None), batch, key)

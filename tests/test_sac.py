@@ -1,5 +1,6 @@
-"""SAC math and probe tasks with known values."""
+"""SAC math and probe tasks with known values, and SAC's actor term with Eq. 3's KL."""
 
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,7 @@ import numpy as np
 
 from srlar_jax import networks
 from srlar_jax.replay import Transition
+from srlar_jax.retrain import kl_term
 from srlar_jax.sac import SACConfig, make_sac
 
 
@@ -72,12 +74,12 @@ PROBE = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False, dis
                   normalize_observations=False)
 
 
-def _train(sac, state, batch_fn, steps, key):
+def _train(sac, state, batch_fn, steps, key, actor_term=None):
     @jax.jit
     def run(state, key):
         def one(s, k):
             k1, k2 = jax.random.split(k)
-            return sac.update(s, batch_fn(k1), k2)[0], None
+            return sac.update(s, batch_fn(k1), k2, actor_term)[0], None
         return jax.lax.scan(one, state, jax.random.split(key, steps))[0]
     return run(state, key)
 
@@ -140,11 +142,15 @@ def test_update_is_pure():
     assert set(m1) >= {"critic_loss", "actor_loss", "alpha", "entropy", "q_mean"}
 
 
+# Eq. 3's KL as SAC's actor term (retrain.kl_term).
+
+
 def test_kl_term_pulls_the_policy_to_the_reference():
     # With Q flat (critic lr tiny) and a large beta, the actor's mean moves to pi_pre's.
-    cfg = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False, kl_beta=10.0,
+    cfg = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False,
                     policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
     sac = make_sac(2, 1, cfg)
+    term = kl_term(sac, 10.0)
     state = sac.init(jax.random.PRNGKey(0))
     ref = sac.init(jax.random.PRNGKey(1)).policy_params
     state = state.replace(reference_policy_params=ref)
@@ -153,10 +159,11 @@ def test_kl_term_pulls_the_policy_to_the_reference():
                        jnp.zeros(64), jnp.zeros(64), jnp.zeros(64), jnp.zeros(64))
     kl = lambda s: float(jnp.mean(networks.gaussian_kl(*sac.actor.apply(s.policy_params, obs),
                                                        *sac.actor.apply(ref, obs))))
-    update = jax.jit(sac.update)  # one compile for the three updates (eager runs op by op)
+    # One compile for the three updates (eager runs op by op).
+    update = jax.jit(functools.partial(sac.update, actor_term=term))
     _, m0 = update(state, batch, jax.random.PRNGKey(3))
     np.testing.assert_allclose(m0["kl_to_pretrained"], kl(state), rtol=1e-5)
-    state = _train(sac, state, lambda k: batch, 500, jax.random.PRNGKey(4))
+    state = _train(sac, state, lambda k: batch, 500, jax.random.PRNGKey(4), term)
     assert kl(state) < 0.05 * m0["kl_to_pretrained"]
     # With itself as the reference the term is exactly 0.
     same = state.replace(reference_policy_params=state.policy_params)
@@ -171,14 +178,15 @@ def test_kl_term_starts_at_kl_start_update():
     batch = Transition(obs, jax.random.uniform(jax.random.PRNGKey(6), (32, 1), minval=-1),
                        jnp.ones(32), obs, jnp.zeros(32), jnp.zeros(32), jnp.zeros(32),
                        jnp.zeros(32), jnp.zeros(32), jnp.zeros(32))
-    plain, with_kl, delayed = (make_sac(2, 1, SACConfig(**base, **kw)) for kw in (
-        {}, {"kl_beta": 1.0}, {"kl_beta": 1.0, "kl_start_update": 3}))
-    state = plain.init(jax.random.PRNGKey(0))
-    state = state.replace(reference_policy_params=plain.init(jax.random.PRNGKey(1)).policy_params)
+    sac = make_sac(2, 1, SACConfig(**base))
+    plain, with_kl, delayed = None, kl_term(sac, 1.0), kl_term(sac, 1.0, start_update=3)
+    state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(1)).policy_params)
     key = jax.random.PRNGKey(3)
     close = lambda a, b: jax.tree.map(  # noqa: E731
         lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), a, b)
-    step, plain_step, kl_step = (jax.jit(s.update) for s in (delayed, plain, with_kl))
+    step, plain_step, kl_step = (jax.jit(functools.partial(sac.update, actor_term=term))
+                                 for term in (delayed, plain, with_kl))
     for n, reference in ((0, plain_step), (2, plain_step), (3, kl_step), (7, kl_step)):
         s_n = state.replace(num_updates=jnp.asarray(n, jnp.int32))
         got, m = step(s_n, batch, key)
@@ -198,24 +206,24 @@ def test_kl_term_averages_over_in_distribution_states_only_by_default():
     # The logged KL is the mean over rows whose own state is in distribution (obs_ood == 0; a
     # plain NumPy reference), all rows with kl_where="everywhere", and 0 when every row's
     # state is OOD. The next state's flag (ood) is set differently and must not matter.
-    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
-                kl_beta=1.0)
+    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
     obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
     obs_ood = (jnp.arange(32) % 3 == 0).astype(jnp.float32)
     next_ood = (jnp.arange(32) % 2 == 0).astype(jnp.float32)
     batch = Transition(obs, jnp.zeros((32, 1)), jnp.zeros(32), obs, jnp.zeros(32), jnp.zeros(32),
                        next_ood, jnp.zeros(32), jnp.zeros(32), obs_ood)
     for where in ("in_distribution", "everywhere"):
-        sac = make_sac(2, 1, SACConfig(kl_where=where, **base))
+        sac = make_sac(2, 1, SACConfig(**base))
+        term = kl_term(sac, 1.0, where)
         state = sac.init(jax.random.PRNGKey(0))
         ref = sac.init(jax.random.PRNGKey(1)).policy_params
         state = state.replace(reference_policy_params=ref)
         per_state = np.asarray(networks.gaussian_kl(*sac.actor.apply(state.policy_params, obs),
                                                     *sac.actor.apply(ref, obs)))
         keep = np.asarray(obs_ood) == 0 if where == "in_distribution" else np.ones(32, bool)
-        _, m = sac.update(state, batch, jax.random.PRNGKey(3))
+        _, m = sac.update(state, batch, jax.random.PRNGKey(3), term)
         np.testing.assert_allclose(m["kl_to_pretrained"], per_state[keep].mean(), rtol=1e-5)
-        _, m = sac.update(state, batch.replace(obs_ood=jnp.ones(32)), jax.random.PRNGKey(3))
+        _, m = sac.update(state, batch.replace(obs_ood=jnp.ones(32)), jax.random.PRNGKey(3), term)
         if where == "in_distribution":
             assert float(m["kl_to_pretrained"]) == 0.0
         else:
@@ -223,18 +231,17 @@ def test_kl_term_averages_over_in_distribution_states_only_by_default():
 
 
 def test_kl_term_over_given_states_with_kl_where_anchor_set():
-    # kl_where="anchor_set": the KL is the mean over the states passed as kl_states (NumPy
+    # where="anchor_set": the KL is the mean over the states passed as kl_states (NumPy
     # closed form of the diagonal-Gaussian KL), whatever the batch's states and OOD flags;
-    # the update refuses a missing kl_states, and kl_states for a batch-state KL.
+    # the term refuses a missing kl_states, and kl_states for a batch-state KL.
     import pytest
 
-    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
-                kl_beta=1.0)
+    base = dict(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
     obs = jax.random.normal(jax.random.PRNGKey(2), (32, 2))
     kl_states = 3.0 + jax.random.normal(jax.random.PRNGKey(4), (8, 2))  # far from the batch's
     z = jnp.zeros(32)
     batch = Transition(obs, jnp.zeros((32, 1)), z, obs, z, z, z, z, z, jnp.ones(32))
-    sac = make_sac(2, 1, SACConfig(kl_where="anchor_set", **base))
+    sac = make_sac(2, 1, SACConfig(**base))
     state = sac.init(jax.random.PRNGKey(0))
     ref = sac.init(jax.random.PRNGKey(1)).policy_params
     state = state.replace(reference_policy_params=ref)
@@ -242,11 +249,11 @@ def test_kl_term_over_given_states_with_kl_where_anchor_set():
     m_q, ls_q = (np.asarray(v, np.float64) for v in sac.actor.apply(ref, kl_states))
     per_state = np.sum(ls_q - ls_p + (np.exp(2 * ls_p) + (m_p - m_q) ** 2)
                        / (2 * np.exp(2 * ls_q)) - 0.5, axis=-1)
-    _, m = sac.update(state, batch, jax.random.PRNGKey(3), kl_states)
+    term = kl_term(sac, 1.0, "anchor_set", kl_states=kl_states)
+    _, m = sac.update(state, batch, jax.random.PRNGKey(3), term)
     np.testing.assert_allclose(m["kl_to_pretrained"], per_state.mean(), rtol=1e-5)
     assert per_state.mean() > 1e-3  # two different random policies: the check has content
     with pytest.raises(ValueError, match="kl_states"):
-        sac.update(state, batch, jax.random.PRNGKey(3))
-    batch_kl = make_sac(2, 1, SACConfig(**base))
+        kl_term(sac, 1.0, "anchor_set")
     with pytest.raises(ValueError, match="pass none"):
-        batch_kl.update(state, batch, jax.random.PRNGKey(3), kl_states)
+        kl_term(sac, 1.0, "in_distribution", kl_states=kl_states)

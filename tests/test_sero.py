@@ -2,6 +2,7 @@
 the consolidation term against a hand-computed weighted NLL, and its training phase."""
 
 import dataclasses
+import functools
 import json
 import warnings
 
@@ -72,35 +73,46 @@ def _batch(n, obs, uncertainty):
 
 
 def test_consolidation_term_is_the_certainty_weighted_nll():
-    cfg = SACConfig(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
-                    consolidation_coef=0.7)
+    # The term's a_orig: the frozen policy's pre-tanh sample from the key the term draws
+    # (split in three: the rest, the sample's noise, the dropout masks; no dropout here).
+    cfg = SACConfig(policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
     sac = make_sac(2, 1, cfg)
     state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(5)).policy_params)
     obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
-    u_orig = jax.random.normal(jax.random.PRNGKey(2), (64, 1))
     u = jax.random.uniform(jax.random.PRNGKey(3), (64,))
-    args = (state.policy_params, state.q_params, jnp.asarray(0.1), obs, jax.random.PRNGKey(4))
-    base, _ = sac.losses.actor(*args)
-    with_c, aux = sac.losses.actor(*args, None, (u_orig, 1.0 - u))
+    key = jax.random.PRNGKey(4)
+    prepare = sero.consolidation_term(sac, 0.7)
+    rest, term = prepare(state, _batch(64, obs, u), key)
+    k_rest, k_orig, _ = jax.random.split(key, 3)
+    np.testing.assert_array_equal(rest, k_rest)
+    o_mean, o_log_std = sac.actor.apply(state.reference_policy_params, obs)
+    u_orig = o_mean + jnp.exp(o_log_std) * jax.random.normal(k_orig, o_mean.shape)
+    mean, log_std = sac.actor.apply(state.policy_params, obs)
+    extra, aux = term(state.policy_params, mean, log_std)
     # Reference: -log of the tanh-Gaussian density at a = tanh(u_orig), by hand.
-    mean, log_std = (np.asarray(x, np.float64) for x in sac.actor.apply(state.policy_params, obs))
+    mean, log_std = (np.asarray(x, np.float64) for x in (mean, log_std))
     x, std = np.asarray(u_orig, np.float64), np.exp(log_std)
     log_n = -0.5 * ((x - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
     nll = -(log_n - np.log(1 - np.tanh(x) ** 2)).sum(-1)
     ref = np.mean((1 - np.asarray(u)) * 0.7 * nll)
     np.testing.assert_allclose(aux["consolidation"], ref, rtol=1e-4)
-    np.testing.assert_allclose(with_c - base, ref, rtol=1e-4)
+    np.testing.assert_allclose(extra, ref, rtol=1e-4)
+    # The actor loss with the term is SAC's plus the term.
+    args = (state.policy_params, state.q_params, jnp.asarray(0.1), obs, jax.random.PRNGKey(6))
+    np.testing.assert_allclose(sac.losses.actor(*args, term)[0] - sac.losses.actor(*args)[0],
+                               ref, rtol=1e-4)
     # Where u = 1 the term vanishes.
-    _, aux1 = sac.losses.actor(*args, None, (u_orig, jnp.zeros(64)))
-    assert float(aux1["consolidation"]) == 0.0
+    _, term1 = prepare(state, _batch(64, obs, jnp.ones(64)), key)
+    assert float(term1(state.policy_params, *sac.actor.apply(state.policy_params, obs))[1]
+                 ["consolidation"]) == 0.0
 
 
 def test_sac_update_consolidates_towards_the_frozen_policy_where_certain():
     # Q flat and no entropy pressure: with u = 0 everywhere the actor is pulled to pi_orig's
     # actions; with u = 1 everywhere nothing pulls and the policy stays where it was.
     cfg = SACConfig(learning_rate=3e-3, init_alpha=1e-6, autotune_alpha=False,
-                    policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False,
-                    consolidation_coef=1.0)
+                    policy_hidden=(16,), critic_hidden=(16,), normalize_observations=False)
     sac = make_sac(2, 1, cfg)
     state = sac.init(jax.random.PRNGKey(0))
     ref = sac.init(jax.random.PRNGKey(1)).policy_params
@@ -108,7 +120,7 @@ def test_sac_update_consolidates_towards_the_frozen_policy_where_certain():
     obs = jax.random.normal(jax.random.PRNGKey(2), (64, 2))
     gap = lambda s: float(jnp.mean(jnp.abs(sac.actor.apply(s.policy_params, obs)[0]
                                            - sac.actor.apply(ref, obs)[0])))
-    step = jax.jit(sac.update)
+    step = jax.jit(functools.partial(sac.update, actor_term=sero.consolidation_term(sac, 1.0)))
     for u, shrinks in ((0.0, True), (1.0, False)):
         s, batch = state, _batch(64, obs, jnp.full(64, u))
         for k in jax.random.split(jax.random.PRNGKey(3), 300):
@@ -122,8 +134,6 @@ def test_sero_config_is_validated_and_preset_per_task():
     with pytest.raises(config_lib.ConfigError, match="'retrain.sero.dropout'"):
         config_lib.preset("ant", "demo", retrain=config_lib.RetrainConfig(
             sero=SeroConfig(dropout=1.0)), protocol="fast")
-    with pytest.raises(config_lib.ConfigError, match="'sac.actor_dropout'"):
-        config_lib.preset("ant", "demo", sac=SACConfig(actor_dropout=0.1), protocol="fast")
 
 
 def test_training_phase_records_the_variance_map_and_retraining_needs_it():

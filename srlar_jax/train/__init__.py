@@ -9,15 +9,15 @@ transitions into the device replay buffer, samples `grad_updates_per_iteration` 
 once and scans the SAC update over them. A *chunk* is `iterations_per_chunk` iterations
 (a `lax.scan`) followed by an evaluation; the host sees the run only between chunks (progress,
 metrics CSV, checkpoints). `make_trainer` exposes `init` and `run_chunk` for that loop; the CLI
-is `python -m srlar_jax.train` (`__main__.py` runs `cli.main`). The CLI starts a run with `start`
-(no physics) and runs the replay prefill as the chunk program's first call (`run_chunk(rs, prefill)` with a
-traced flag), so the physics step and the update are compiled once, in one program.
+is `python -m srlar_jax.train` (`__main__.py` runs `cli.main`). The CLI starts a run with
+`start` (no physics) and runs the replay prefill as the chunk program's first call
+(`run_chunk(rs, prefill)` with a traced flag), so the physics step and the update are compiled
+once, in one program.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import functools
 import os
 from typing import Any, Callable, NamedTuple
@@ -148,11 +148,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                 + (["q_params", "target_q_params"] if r.load_critic else [])
                 + ([] if r.reset_temperature else ["log_alpha"]))
         initial_networks = {k: initial_networks[k] for k in keep}
-    kl_beta = r.kl_beta if recover and r.uses_kl else 0.0
-    sac = make_sac(obs_size, env.action_size, dataclasses.replace(
-        config.sac, kl_beta=kl_beta, kl_where=r.kl_where, kl_start_update=r.kl_start_update,
-        actor_dropout=r.sero.dropout if use_sero else 0.0,
-        consolidation_coef=r.sero.consol_coef if recover and use_sero else 0.0))
+    sac = make_sac(obs_size, env.action_size, config.sac, r.sero.dropout if use_sero else 0.0)
     sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
     retrainer = (retrain.make_retrainer(config, config.make_env("train"),
                                         sac, anchor_set) if recover else None)
