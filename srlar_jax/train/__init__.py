@@ -180,25 +180,19 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     repeat = config.prefill_action_repeat
 
     def collect(sac_state, env_state, episodes, start, key, random_actions, held=None):
-        """`unroll_length` steps of every env, by the policy or uniform random actions (each
-        held for `prefill_action_repeat` steps of its episode; `held` carries the actions
-        being held from one call to the next). `random_actions`: a Python bool, or a traced
-        bool scalar (the chunk program's `prefill`: both kinds of action are computed and one
-        is selected, so one compiled program serves both). Returns the last actions too."""
+        """`unroll_length` steps of every env, by the policy or, where the bool scalar
+        `random_actions` (the chunk's `prefill` flag) is set, uniform random actions (each held
+        for `prefill_action_repeat` steps of its episode; `held` carries the actions being
+        held from one call to the next). Both kinds of action are computed and one selected,
+        so one compiled program serves both. Returns the last actions too."""
         def one(carry, k):
             env_state, episodes, held = carry
-            if random_actions is not False:
-                rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
-                if repeat > 1:
-                    fresh = (env_state.info["steps"] % repeat) == 0
-                    rand = jnp.where(fresh[:, None], rand, held)
-            if random_actions is not True:
-                action = sac.policy(sac_state.policy_params, sac_state.normalizer,
-                                    env_state.obs, k)
-            if random_actions is True:
-                action = rand
-            elif random_actions is not False:
-                action = jnp.where(random_actions, rand, action)
+            rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
+            if repeat > 1:
+                fresh = (env_state.info["steps"] % repeat) == 0
+                rand = jnp.where(fresh[:, None], rand, held)
+            action = sac.policy(sac_state.policy_params, sac_state.normalizer, env_state.obs, k)
+            action = jnp.where(random_actions, rand, action)
             env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
             return (env_state, episodes, action), (tr, fin)
 
@@ -211,6 +205,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
         """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
         method needs them), updates the normaliser and inserts the chunk into the buffer.
+        `prefill`: the chunk's bool flag.
 
         SeRO's training phase records its variance map m_j from the first training iteration
         on, not in the `prefill`: there the actions are random, the networks fresh, and the
@@ -222,9 +217,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         (experiments/results/2026-12-13-retrain/README.md, the ant-run9-h100 section)."""
         if use_sero and recover:
             trs = sero.label(sstate, sac_state, trs, key)
-        elif use_sero and prefill is False:
-            sstate = sero.observe(sstate, sac_state, trs.obs, key)
-        elif use_sero and prefill is not True:  # traced: the chunk program's flag
+        elif use_sero:
             sstate = jax.lax.cond(prefill, lambda: sstate,
                                   lambda: sero.observe(sstate, sac_state, trs.obs, key))
         episode_labels = label_returns and config.retrain.return_label == "episode"
@@ -369,9 +362,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     n_pre, ipc = config.prefill_iterations, config.iterations_per_chunk
 
     def iteration(carry, prefill, no_updates):
-        """One iteration; with `prefill` (a Python bool, or the chunk program's traced flag)
-        its actions are random and it takes no gradient step (the replay prefill), reporting
-        `no_updates` (zeros of the update's metrics) instead. `carry`: (RunState, restart
+        """One iteration; where the bool scalar `prefill` is set its actions are random and it
+        takes no gradient step (the replay prefill), reporting `no_updates` (zeros of the
+        update's metrics) instead. `carry`: (RunState, restart
         states, held prefill actions, sums of the update's and the finished episodes' metrics)."""
         rs, start, held, sums = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
@@ -390,13 +383,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             with jax.named_scope("updates"):
                 return updates(sac_state, rstate, batches, k_upd)
 
-        if prefill is False:
-            (sac_state, rstate), step_metrics = learn()
-        elif prefill is True:
-            step_metrics = no_updates
-        else:
-            (sac_state, rstate), step_metrics = jax.lax.cond(
-                prefill, lambda: ((sac_state, rstate), no_updates), learn)
+        (sac_state, rstate), step_metrics = jax.lax.cond(
+            prefill, lambda: ((sac_state, rstate), no_updates), learn)
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         sums = jax.tree.map(lambda a, b: a + b.astype(a.dtype), sums, (step_metrics, fin))
@@ -404,18 +392,15 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 
     def chunk_loop(rs: RunState, prefill=False):
         """The chunk's iterations: `iterations_per_chunk` training ones, or with `prefill` the
-        run's `prefill_iterations` random-action ones, from reset envs. `prefill` is a Python
-        bool, or a traced bool scalar: then one program (one compile of the physics step and
+        run's `prefill_iterations` random-action ones, from reset envs. `prefill` is a bool
+        scalar, traced in the CLI's programs: one program (one compile of the physics step and
         the update) runs both, and its loop's trip count is read on the device. Returns the
         new state, the iterations' (SAC metrics, finished-episode) sums and the evaluation key."""
+        prefill = jnp.asarray(prefill, bool)
         key, k_start, k_eval = jax.random.split(rs.key, 3)
         # Finished envs restart from these states; drawn anew each chunk for diversity.
         start = shard_data(v_reset(jax.random.split(k_start, n_envs)))
-        env_state, episodes = rs.env_state, rs.episodes
-        if prefill is True:
-            env_state = start
-        elif prefill is not False:
-            env_state = jax.tree.map(lambda a, b: jnp.where(prefill, a, b), start, env_state)
+        env_state = jax.tree.map(lambda a, b: jnp.where(prefill, a, b), start, rs.env_state)
         rs = rs.replace(key=key, env_state=env_state)
         zeros = lambda tree: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)  # noqa: E731
         # The update's metrics, by shape alone (no physics traced): zeros in a prefill.
@@ -425,23 +410,19 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         finished = finished_sums(EpisodeStats.zeros(n_envs), jnp.zeros(n_envs, bool),
                                  rs.env_state.info["returned"])
         carry = (rs, start, jnp.zeros((n_envs, env.action_size)), (no_updates, finished))
-        trips = {True: n_pre, False: ipc}[prefill] if isinstance(prefill, bool) else (
-            jnp.where(prefill, n_pre, ipc))
         rs, _, _, sums = jax.lax.fori_loop(
-            0, trips, lambda i, c: iteration(c, prefill, no_updates), carry)
-        if prefill is not False:
-            # As the run's first chunk sees them: episode sums from the end of the prefill on.
-            zero = EpisodeStats.zeros(n_envs)
-            episodes = zero if prefill is True else jax.tree.map(
-                lambda a, b: jnp.where(prefill, a, b), zero, rs.episodes)
-            rs = rs.replace(episodes=episodes)
+            0, jnp.where(prefill, n_pre, ipc), lambda i, c: iteration(c, prefill, no_updates),
+            carry)
+        # As the run's first chunk sees them: episode sums from the end of the prefill on.
+        rs = rs.replace(episodes=jax.tree.map(lambda a, b: jnp.where(prefill, a, b),
+                                              EpisodeStats.zeros(n_envs), rs.episodes))
         return rs, sums, k_eval
 
     def train_chunk(rs: RunState, prefill=False) -> tuple[RunState, dict, jax.Array]:
         """`run_chunk` without its evaluation: `iterations_per_chunk` iterations; returns the
         new state, the training metrics and the key the chunk's evaluation draws from. With
-        `prefill` (True, or a traced bool: see `chunk_loop`) it is the run's prefill instead,
-        from `start`'s state, and its metrics mean nothing."""
+        `prefill` (a bool scalar: see `chunk_loop`) it is the run's prefill instead, from
+        `start`'s state, and its metrics mean nothing."""
         TRACE_COUNTS["run_chunk"] += 1
         rs, (sac_m, fin), k_eval = chunk_loop(rs, prefill)
         n_ep = jnp.maximum(fin["episodes"], 1)
@@ -478,14 +459,11 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         With `prefill` the run's prefill (see `train_chunk`), and no evaluation: its metrics
         are zeros."""
         rs, metrics, k_eval = train_chunk(rs, prefill)
-        if prefill is False:
-            metrics.update(evaluate_chunk(rs.sac, k_eval))
-            return rs, metrics
         no = jnp.zeros(config.num_eval_envs, bool)
         skip = evaluation_summary(evaluation_sums(no, no))
         skip["nonfinite/eval_return"] = jnp.zeros(())
-        metrics.update(skip if prefill is True else jax.lax.cond(
-            prefill, lambda: skip, lambda: evaluate_chunk(rs.sac, k_eval)))
+        metrics.update(jax.lax.cond(jnp.asarray(prefill, bool), lambda: skip,
+                                    lambda: evaluate_chunk(rs.sac, k_eval)))
         return rs, metrics
 
     def update(sac_state, rstate, batch, key):
@@ -510,9 +488,11 @@ def make_train(config: Config, initial_networks: dict | None = None
     trainer = make_trainer(config, initial_networks)
 
     def train(key):
-        rs = trainer.init(key)
-        return jax.lax.scan(lambda rs, _: trainer.run_chunk(rs), rs, None,
-                            length=config.num_chunks)
+        # The prefill, then the chunks: one loop over the chunk program, as the CLI runs it
+        # (its physics step and update traced once); the prefill's metrics are dropped.
+        prefill = jnp.arange(config.num_chunks + 1) == 0
+        rs, metrics = jax.lax.scan(trainer.run_chunk, trainer.start(key), prefill)
+        return rs, jax.tree.map(lambda x: x[1:], metrics)
 
     return train
 
