@@ -86,6 +86,12 @@ class Stages(NamedTuple):
 
 
 class Trainer(NamedTuple):
+    """A run's pure per-seed functions (`make_trainer`). A run is `start(key)` (no physics),
+    then `run_chunk(rs, True)` (the replay prefill), then `run_chunk(rs)` per chunk; `init`
+    is the first two together. `run_chunk` is `train_chunk` then `evaluate_chunk`, which the
+    CLI compiles apart; `compiled_seed_functions` and `compiled_chunk_parts` vmap them over
+    seeds, `make_train` scans them into one function of a key."""
+
     config: Config
     env: envs.RecoveryEnv
     sac: SAC
