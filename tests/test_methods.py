@@ -38,3 +38,20 @@ def test_no_module_but_methods_compares_a_method_name():
              for i, line in enumerate(path.read_text().splitlines(), 1)
              if "method" in line and compare.search(line)]
     assert not found, "\n".join(found)
+
+
+def test_sac_is_plain_sac_with_one_hook():
+    # No method lives inside SAC: its config holds SAC's own hyperparameters, and sac.py
+    # imports nothing of the methods (Eq. 3 and SeRO's consolidation come as an actor_term).
+    import ast
+    import dataclasses
+
+    from srlar_jax.sac import SACConfig
+
+    fields = {f.name for f in dataclasses.fields(SACConfig)}
+    assert not {f for f in fields if re.search(r"kl|consol|dropout|sero|aux|anchor", f)}, fields
+    tree = ast.parse((PACKAGE / "sac.py").read_text())
+    imported = {a.name if n.module == "srlar_jax" else n.module.split(".")[1]
+                for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+                and (n.module or "").startswith("srlar_jax") for a in n.names}
+    assert imported <= {"networks", "replay"}, imported
