@@ -116,6 +116,69 @@ def _all_finite(tree) -> jax.Array:
                    ).astype(jnp.float32)
 
 
+def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
+                    shard_data: Callable = lambda tree: tree) -> tuple[Callable, Callable]:
+    """The chunk's evaluation: `num_eval_envs` deterministic episodes of `episode_length` steps
+    from fresh resets. Returns (`evaluate(sac_state, key) -> metrics`, `skipped() -> the
+    same metrics, all zero`: a chunk without an evaluation)."""
+    n = config.num_eval_envs
+
+    def evaluate(sac_state: SACState, key) -> dict:
+        """Deterministic-policy episodes from fresh resets; recovery figures included."""
+        state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
+        init = evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
+
+        def one(carry, k):
+            state, acc = carry
+            # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
+            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k,
+                                deterministic=True)
+            nstate = shard_data(jax.vmap(env.step)(state, action))
+            alive = acc["alive"]
+            now_returned = nstate.info["returned"] > 0
+            first_return = alive & now_returned & ~acc["returned"]
+            acc = dict(
+                alive=alive & (nstate.done == 0),
+                ret=acc["ret"] + alive * nstate.reward,
+                true_ret=acc["true_ret"] + alive * nstate.metrics["true_reward"],
+                length=acc["length"] + alive,
+                vel=acc["vel"] + alive * nstate.metrics["forward_velocity"],
+                returned=acc["returned"] | (alive & now_returned),
+                steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
+            )
+            return (nstate, acc), None
+
+        k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
+        (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
+        return evaluation_summary(acc)
+
+    def evaluation_sums(alive, returned) -> dict:
+        """`evaluate`'s per-episode sums before its first step (all zero but these two)."""
+        zero = jnp.zeros(n)
+        return dict(alive=alive, ret=zero, true_ret=zero, length=zero, vel=zero,
+                    returned=returned, steps_to_return=zero)
+
+    def evaluation_summary(acc: dict) -> dict:
+        """`evaluate`'s metrics from its per-episode sums."""
+        returned = acc["returned"].astype(jnp.float32)
+        return {
+            "eval/return": jnp.mean(acc["ret"]),
+            "eval/return_std": jnp.std(acc["ret"]),
+            "eval/true_return": jnp.mean(acc["true_ret"]),
+            "eval/episode_length": jnp.mean(acc["length"]),
+            "eval/forward_velocity": jnp.mean(acc["vel"] / jnp.maximum(acc["length"], 1)),
+            "eval/returned_fraction": jnp.mean(returned),
+            "eval/steps_to_return": jnp.sum(acc["steps_to_return"] * returned)
+            / jnp.maximum(jnp.sum(returned), 1.0),
+        }
+
+    def skipped() -> dict:
+        no = jnp.zeros(n, bool)
+        return evaluation_summary(evaluation_sums(no, no))
+
+    return evaluate, skipped
+
+
 def make_trainer(config: Config, initial_networks: dict | None = None,
                  mesh: Mesh | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
@@ -164,6 +227,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
 
     def example_transition():
         z = jnp.zeros(())
@@ -311,56 +375,6 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                              "(its start sets them), or retrain.method")
         return chunk_loop(start(key), True)[0]
 
-    def evaluate(sac_state: SACState, key) -> dict:
-        """Deterministic-policy episodes from fresh resets; recovery figures included."""
-        n = config.num_eval_envs
-        state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
-        init = evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
-
-        def one(carry, k):
-            state, acc = carry
-            # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
-            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k,
-                                deterministic=True)
-            nstate = shard_data(jax.vmap(env.step)(state, action))
-            alive = acc["alive"]
-            now_returned = nstate.info["returned"] > 0
-            first_return = alive & now_returned & ~acc["returned"]
-            acc = dict(
-                alive=alive & (nstate.done == 0),
-                ret=acc["ret"] + alive * nstate.reward,
-                true_ret=acc["true_ret"] + alive * nstate.metrics["true_reward"],
-                length=acc["length"] + alive,
-                vel=acc["vel"] + alive * nstate.metrics["forward_velocity"],
-                returned=acc["returned"] | (alive & now_returned),
-                steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
-            )
-            return (nstate, acc), None
-
-        k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
-        (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
-        return evaluation_summary(acc)
-
-    def evaluation_sums(alive, returned) -> dict:
-        """`evaluate`'s per-episode sums before its first step (all zero but these two)."""
-        zero = jnp.zeros(config.num_eval_envs)
-        return dict(alive=alive, ret=zero, true_ret=zero, length=zero, vel=zero,
-                    returned=returned, steps_to_return=zero)
-
-    def evaluation_summary(acc: dict) -> dict:
-        """`evaluate`'s metrics from its per-episode sums."""
-        returned = acc["returned"].astype(jnp.float32)
-        return {
-            "eval/return": jnp.mean(acc["ret"]),
-            "eval/return_std": jnp.std(acc["ret"]),
-            "eval/true_return": jnp.mean(acc["true_ret"]),
-            "eval/episode_length": jnp.mean(acc["length"]),
-            "eval/forward_velocity": jnp.mean(acc["vel"] / jnp.maximum(acc["length"], 1)),
-            "eval/returned_fraction": jnp.mean(returned),
-            "eval/steps_to_return": jnp.sum(acc["steps_to_return"] * returned)
-            / jnp.maximum(jnp.sum(returned), 1.0),
-        }
-
     def sample(buf, key):
         g, b = config.grad_updates_per_iteration, config.batch_size
         return shard_data(buffer.sample(buf, key, b, num_batches=g), axis=1)
@@ -465,8 +479,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         With `prefill` the run's prefill (see `train_chunk`), and no evaluation: its metrics
         are zeros."""
         rs, metrics, k_eval = train_chunk(rs, prefill)
-        no = jnp.zeros(config.num_eval_envs, bool)
-        skip = evaluation_summary(evaluation_sums(no, no))
+        skip = no_evaluation()
         skip["nonfinite/eval_return"] = jnp.zeros(())
         metrics.update(jax.lax.cond(jnp.asarray(prefill, bool), lambda: skip,
                                     lambda: evaluate_chunk(rs.sac, k_eval)))
