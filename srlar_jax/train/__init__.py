@@ -179,6 +179,53 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
     return evaluate, skipped
 
 
+def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
+                   shard_data: Callable = lambda tree: tree) -> Callable:
+    """The chunk's data collection: `collect(sac_state, env_state, episodes, start, key,
+    random_actions, held) -> (env_state, episodes, transitions, finished sums, held)`, every
+    env stepped `unroll_length` times; a finished env restarts from its `start` state."""
+    n_envs, repeat = config.num_envs, config.prefill_action_repeat
+    v_step = jax.vmap(env.step)
+
+    def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
+        """Steps all envs, records transitions with the true next obs, resets finished envs to
+        their start state and returns the finished episodes' sums."""
+        nstate = v_step(env_state, action)
+        tr = envs.transition(env_state, action, nstate)
+        ep = EpisodeStats(episodes.ret + nstate.reward,
+                          episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
+        done = nstate.done > 0
+        finished = finished_sums(ep, done, nstate.info["returned"])
+        nstate = shard_data(envs.reset_where_done(done, start, nstate))
+        ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
+        return nstate, ep, tr, finished
+
+    def collect(sac_state, env_state, episodes, start, key, random_actions, held=None):
+        """`unroll_length` steps of every env, by the policy or, where the bool scalar
+        `random_actions` (the chunk's `prefill` flag) is set, uniform random actions (each held
+        for `prefill_action_repeat` steps of its episode; `held` carries the actions being
+        held from one call to the next). Both kinds of action are computed and one selected,
+        so one compiled program serves both. Returns the last actions too."""
+        def one(carry, k):
+            env_state, episodes, held = carry
+            rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
+            if repeat > 1:
+                fresh = (env_state.info["steps"] % repeat) == 0
+                rand = jnp.where(fresh[:, None], rand, held)
+            action = sac.policy(sac_state.policy_params, sac_state.normalizer, env_state.obs, k)
+            action = jnp.where(random_actions, rand, action)
+            env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
+            return (env_state, episodes, action), (tr, fin)
+
+        keys = jax.random.split(key, config.unroll_length)
+        held = jnp.zeros((n_envs, env.action_size)) if held is None else held
+        (env_state, episodes, held), (trs, fins) = jax.lax.scan(
+            one, (env_state, episodes, held), keys)
+        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held
+
+    return collect
+
+
 def make_trainer(config: Config, initial_networks: dict | None = None,
                  mesh: Mesh | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
@@ -226,51 +273,14 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     buffer = ReplayBuffer(config.buffer_size, shards)
     shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
-    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    v_reset = jax.vmap(env.reset)
     evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
+    collect = make_collector(config, env, sac, shard_data)
 
     def example_transition():
         z = jnp.zeros(())
         return Transition(jnp.zeros(obs_size), jnp.zeros(env.action_size), z,
                           jnp.zeros(obs_size), z, z, z, z, z, z)
-
-    def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
-        """Steps all envs, records transitions with the true next obs, resets finished envs to
-        their start state and returns the finished episodes' sums."""
-        nstate = v_step(env_state, action)
-        tr = envs.transition(env_state, action, nstate)
-        ep = EpisodeStats(episodes.ret + nstate.reward,
-                          episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
-        done = nstate.done > 0
-        finished = finished_sums(ep, done, nstate.info["returned"])
-        nstate = shard_data(envs.reset_where_done(done, start, nstate))
-        ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
-        return nstate, ep, tr, finished
-
-    repeat = config.prefill_action_repeat
-
-    def collect(sac_state, env_state, episodes, start, key, random_actions, held=None):
-        """`unroll_length` steps of every env, by the policy or, where the bool scalar
-        `random_actions` (the chunk's `prefill` flag) is set, uniform random actions (each held
-        for `prefill_action_repeat` steps of its episode; `held` carries the actions being
-        held from one call to the next). Both kinds of action are computed and one selected,
-        so one compiled program serves both. Returns the last actions too."""
-        def one(carry, k):
-            env_state, episodes, held = carry
-            rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
-            if repeat > 1:
-                fresh = (env_state.info["steps"] % repeat) == 0
-                rand = jnp.where(fresh[:, None], rand, held)
-            action = sac.policy(sac_state.policy_params, sac_state.normalizer, env_state.obs, k)
-            action = jnp.where(random_actions, rand, action)
-            env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
-            return (env_state, episodes, action), (tr, fin)
-
-        keys = jax.random.split(key, config.unroll_length)
-        held = jnp.zeros((n_envs, env.action_size)) if held is None else held
-        (env_state, episodes, held), (trs, fins) = jax.lax.scan(
-            one, (env_state, episodes, held), keys)
-        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held
 
     def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
         """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
