@@ -226,6 +226,53 @@ def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
     return collect
 
 
+def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) -> tuple:
+    """The iteration's gradient steps: (`step((sac_state, rstate), (batch, key),
+    train_encoder) -> ((sac_state, rstate), metrics)`, one step: SAC's, or retraining's with
+    `retrainer`; `updates(sac_state, rstate, batches, key)`, all of an iteration's)."""
+    recover = retrainer is not None
+    use_sero = methods.is_sero(config.retrain.method)
+    every = config.retrain.encoder_update_every if recover and config.retrain.uses_aux_reward else 1
+
+    def sgd_step(carry, xs, train_encoder=True):
+        (sac_state, rstate), (batch, key) = carry, xs
+        if recover:
+            sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key, train_encoder)
+        else:
+            with jax.named_scope("sac_update"):
+                sac_state, m = sac.update(sac_state, batch, key)
+        if use_sero and recover:
+            m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
+        return (sac_state, rstate), m
+
+    def updates(sac_state, rstate, batches, key):
+        """The iteration's grad_updates_per_iteration steps on `batches` (stacked), the encoder
+        stepping on the first of every `retrain.encoder_update_every`; returns the new states
+        and each metric averaged over the steps that report it."""
+        g = config.grad_updates_per_iteration
+        keys = jax.random.split(key, g)
+        if every == 1:
+            carry, m = jax.lax.scan(sgd_step, (sac_state, rstate), (batches, keys))
+            return carry, jax.tree.map(jnp.mean, m)
+
+        def group(carry, xs):
+            head, tail = jax.tree.map(lambda x: x[0], xs), jax.tree.map(lambda x: x[1:], xs)
+            carry, m_head = sgd_step(carry, head)
+            carry, m_tail = jax.lax.scan(lambda c, x: sgd_step(c, x, train_encoder=False),
+                                         carry, tail)
+            # Every step reports SAC's and r_aux's metrics; only the head, the encoder's.
+            m = {k: (v + jnp.sum(m_tail[k], axis=0)) / every if k in m_tail else v
+                 for k, v in m_head.items()}
+            return carry, m
+
+        grouped = jax.tree.map(lambda x: x.reshape(g // every, every, *x.shape[1:]),
+                               (batches, keys))
+        carry, m = jax.lax.scan(group, (sac_state, rstate), grouped)
+        return carry, jax.tree.map(jnp.mean, m)
+
+    return sgd_step, updates
+
+
 def make_trainer(config: Config, initial_networks: dict | None = None,
                  mesh: Mesh | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
@@ -268,6 +315,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
     retrainer = (retrain.make_retrainer(config, config.make_env("train"),
                                         sac, anchor_set) if recover else None)
+    sgd_step, updates = make_updates(config, sac, retrainer)
     label_returns = recover and config.retrain.uses_aux_reward
     shards = config.data_shards
     buffer = ReplayBuffer(config.buffer_size, shards)
@@ -314,44 +362,6 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         if episode_labels:
             rstate, buf = retrainer.label_episodes(sac_state, rstate, buf, chunk, rows)
         return sac_state, rstate, sstate, buf
-
-    def sgd_step(carry, xs, train_encoder=True):
-        (sac_state, rstate), (batch, key) = carry, xs
-        if recover:
-            sac_state, rstate, m = retrainer.update(sac_state, rstate, batch, key, train_encoder)
-        else:
-            with jax.named_scope("sac_update"):
-                sac_state, m = sac.update(sac_state, batch, key)
-        if use_sero and recover:
-            m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
-        return (sac_state, rstate), m
-
-    every = config.retrain.encoder_update_every if recover and config.retrain.uses_aux_reward else 1
-
-    def updates(sac_state, rstate, batches, key):
-        """The iteration's grad_updates_per_iteration steps on `batches` (stacked), the encoder
-        stepping on the first of every `retrain.encoder_update_every`; returns the new states
-        and each metric averaged over the steps that report it."""
-        g = config.grad_updates_per_iteration
-        keys = jax.random.split(key, g)
-        if every == 1:
-            carry, m = jax.lax.scan(sgd_step, (sac_state, rstate), (batches, keys))
-            return carry, jax.tree.map(jnp.mean, m)
-
-        def group(carry, xs):
-            head, tail = jax.tree.map(lambda x: x[0], xs), jax.tree.map(lambda x: x[1:], xs)
-            carry, m_head = sgd_step(carry, head)
-            carry, m_tail = jax.lax.scan(lambda c, x: sgd_step(c, x, train_encoder=False),
-                                         carry, tail)
-            # Every step reports SAC's and r_aux's metrics; only the head, the encoder's.
-            m = {k: (v + jnp.sum(m_tail[k], axis=0)) / every if k in m_tail else v
-                 for k, v in m_head.items()}
-            return carry, m
-
-        grouped = jax.tree.map(lambda x: x.reshape(g // every, every, *x.shape[1:]),
-                               (batches, keys))
-        carry, m = jax.lax.scan(group, (sac_state, rstate), grouped)
-        return carry, jax.tree.map(jnp.mean, m)
 
     def start(key) -> RunState:
         """A fresh run before its prefill: networks (pi_pre's in retraining), the retraining
