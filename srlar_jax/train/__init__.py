@@ -273,6 +273,43 @@ def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) 
     return sgd_step, updates
 
 
+def make_store(config: Config, buffer: ReplayBuffer, retrainer: retrain.Retrainer | None,
+               sero: sero_lib.Sero | None, shard_data: Callable = lambda tree, axis=0: tree
+               ) -> Callable:
+    """The chunk's store: `store(sac_state, rstate, sstate, buf, trs, key, prefill) ->
+    (sac_state, rstate, sstate, buf)`; `retrainer` in phase recover, `sero` for method sero."""
+    recover, use_sero = retrainer is not None, sero is not None
+    label_returns = recover and config.retrain.uses_aux_reward
+    shards, n_envs = config.data_shards, config.num_envs
+
+    def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
+        """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
+        method needs them), updates the normaliser and inserts the chunk into the buffer.
+        `prefill`: the chunk's bool flag; SeRO's training phase records its variance map from
+        the first training iteration on, not in the prefill (docs/design-notes.md)."""
+        if use_sero and recover:
+            trs = sero.label(sstate, sac_state, trs, key)
+        elif use_sero:
+            sstate = jax.lax.cond(prefill, lambda: sstate,
+                                  lambda: sero.observe(sstate, sac_state, trs.obs, key))
+        episode_labels = label_returns and config.retrain.return_label == "episode"
+        if episode_labels:  # labelled when each episode ends, after the insert
+            chunk, rows = trs, buffer.insert_rows(buf, config.unroll_length, n_envs)
+            trs = trs.replace(return_to_go=jnp.full_like(trs.return_to_go, jnp.nan))
+        elif label_returns:
+            trs = retrainer.label_returns(sac_state, rstate, trs)
+            rstate = retrainer.observe_returns(rstate, trs)
+        rows_of = shard_data(replay.shard_rows(trs, shards))
+        if config.sac.normalize_observations and not (recover and config.retrain.freeze_normalizer):
+            sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(rows_of.obs))
+        buf = buffer.add(buf, rows_of)
+        if episode_labels:
+            rstate, buf = retrainer.label_episodes(sac_state, rstate, buf, chunk, rows)
+        return sac_state, rstate, sstate, buf
+
+    return store
+
+
 def make_trainer(config: Config, initial_networks: dict | None = None,
                  mesh: Mesh | None = None) -> Trainer:
     """Builds the pure per-seed functions of a run of `config`.
@@ -316,52 +353,18 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     retrainer = (retrain.make_retrainer(config, config.make_env("train"),
                                         sac, anchor_set) if recover else None)
     sgd_step, updates = make_updates(config, sac, retrainer)
-    label_returns = recover and config.retrain.uses_aux_reward
-    shards = config.data_shards
-    buffer = ReplayBuffer(config.buffer_size, shards)
+    buffer = ReplayBuffer(config.buffer_size, config.data_shards)
     shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
     v_reset = jax.vmap(env.reset)
     evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
     collect = make_collector(config, env, sac, shard_data)
+    store = make_store(config, buffer, retrainer, sero, shard_data)
 
     def example_transition():
         z = jnp.zeros(())
         return Transition(jnp.zeros(obs_size), jnp.zeros(env.action_size), z,
                           jnp.zeros(obs_size), z, z, z, z, z, z)
-
-    def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
-        """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
-        method needs them), updates the normaliser and inserts the chunk into the buffer.
-        `prefill`: the chunk's bool flag.
-
-        SeRO's training phase records its variance map m_j from the first training iteration
-        on, not in the `prefill`: there the actions are random, the networks fresh, and the
-        normaliser unsettled (after the first batch of near-identical reset observations
-        some input stds are ~1e-6, so the next inputs are huge). On a CPU Ant run every m_j
-        was set in the prefill and never raised after it (median 151); the shipped SeRO Ant,
-        trained before this rule, has a median m_j of 321, while its own states reach at most
-        0.07 of m_j, which held u(s) near 0.05 out of distribution
-        (experiments/results/2026-12-13-retrain/README.md, the ant-run9-h100 section)."""
-        if use_sero and recover:
-            trs = sero.label(sstate, sac_state, trs, key)
-        elif use_sero:
-            sstate = jax.lax.cond(prefill, lambda: sstate,
-                                  lambda: sero.observe(sstate, sac_state, trs.obs, key))
-        episode_labels = label_returns and config.retrain.return_label == "episode"
-        if episode_labels:  # labelled when each episode ends, after the insert
-            chunk, rows = trs, buffer.insert_rows(buf, config.unroll_length, n_envs)
-            trs = trs.replace(return_to_go=jnp.full_like(trs.return_to_go, jnp.nan))
-        elif label_returns:
-            trs = retrainer.label_returns(sac_state, rstate, trs)
-            rstate = retrainer.observe_returns(rstate, trs)
-        rows_of = shard_data(replay.shard_rows(trs, shards))
-        if config.sac.normalize_observations and not (recover and config.retrain.freeze_normalizer):
-            sac_state = sac_state.replace(normalizer=sac_state.normalizer.update(rows_of.obs))
-        buf = buffer.add(buf, rows_of)
-        if episode_labels:
-            rstate, buf = retrainer.label_episodes(sac_state, rstate, buf, chunk, rows)
-        return sac_state, rstate, sstate, buf
 
     def start(key) -> RunState:
         """A fresh run before its prefill: networks (pi_pre's in retraining), the retraining
