@@ -193,7 +193,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
     use_kl = r.uses_kl and r.kl_beta > 0
-    consolidate = methods.is_sero(r.method) and r.sero.consol_coef > 0
+    # SeRO's consolidation term needs nothing of the step: built once.
+    consolidation = (sero.consolidation_term(sac, r.sero.consol_coef)
+                     if methods.is_sero(r.method) and r.sero.consol_coef > 0 else None)
 
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)
@@ -311,8 +313,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     def update(sac_state: SACState, rstate: RetrainState, batch: Transition, key,
                train_encoder: bool = True):
         """One retraining step: r_aux into the batch (Eq. 2), SAC with its actor term (Eq. 3,
-        or SeRO's consolidation), the encoder on Eq. 1. With `train_encoder` False (a Python bool: the step of
-        `retrain.encoder_update_every` that is not the first of its group) the encoder and
+        or SeRO's consolidation), the encoder on Eq. 1. With `train_encoder` False (a Python
+        bool: the step of `retrain.encoder_update_every` that is not the first of its group)
+        the encoder and
         the discriminator are left as they are and r_aux comes from a forward pass alone;
         the keys are drawn as with it, so the same batch gets the same anchors and r_aux."""
         metrics = {}
@@ -375,7 +378,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
                 "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
                 **enc_metrics}
-        actor_term = None
+        actor_term = consolidation
         if use_kl:
             kl_states = None
             if r.kl_where == "anchor_set":
@@ -387,8 +390,6 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
             actor_term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update,
                                  r.kl_log_std_floor, kl_states,
                                  None if rstate.switches is None else rstate.switches[1])
-        elif consolidate:
-            actor_term = sero.consolidation_term(sac, r.sero.consol_coef)
         with jax.named_scope("sac_update"):
             sac_state, sac_metrics = sac.update(sac_state, batch, key, actor_term)
         return sac_state, rstate, {**sac_metrics, **metrics}

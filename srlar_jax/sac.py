@@ -78,7 +78,7 @@ class SACState:
 
 
 class SAC(NamedTuple):
-    """The pure functions of SAC for one (obs_size, action_size, config)."""
+    """The pure functions of SAC for one (obs_size, action_size, config, actor_dropout)."""
 
     init: Callable[[jax.Array], SACState]
     update: Callable[[SACState, Transition, jax.Array], tuple[SACState, dict]]

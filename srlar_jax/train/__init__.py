@@ -274,7 +274,7 @@ def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) 
 
 
 def make_store(config: Config, buffer: ReplayBuffer, retrainer: retrain.Retrainer | None,
-               sero: sero_lib.Sero | None, shard_data: Callable = lambda tree, axis=0: tree
+               sero: sero_lib.Sero | None, shard_data: Callable = lambda tree: tree
                ) -> Callable:
     """The chunk's store: `store(sac_state, rstate, sstate, buf, trs, key, prefill) ->
     (sac_state, rstate, sstate, buf)`; `retrainer` in phase recover, `sero` for method sero."""
