@@ -9,6 +9,7 @@ consolidation term, and a training phase of its own that records the variance ma
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, Callable, NamedTuple
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,21 @@ METHODS: dict[str, Method] = {m.name: m for m in _ALL}
 # (`--retrain.methods`).
 DEFAULT = "srlar"
 SRLAR_PROGRAM = tuple(m.name for m in _ALL if not m.sero)
+
+
+class Plugin(NamedTuple):
+    """What a method adds at the trainer's fixed points beside SRL-AR's program (retrain.py),
+    as pure per-seed functions: its own state, a look at each collected chunk before the
+    buffer insert, a term of the actor loss in retraining, metrics of each update's batch."""
+
+    init: Callable[[], Any]  # () -> the method's state (RunState.sero)
+    store: Callable[..., tuple]  # (state, sac_state, trs, key, prefill) -> (state, trs)
+    actor_term: Any = None  # a sac.ActorTerm added in retraining, or None
+    metrics: Callable[[Any], dict] = lambda batch: {}  # (batch) -> extra update metrics
+
+
+# A method with nothing beyond SRL-AR's program (srlar, its ablations, plain SAC).
+PLAIN = Plugin(init=lambda: None, store=lambda state, sac_state, trs, key, prefill: (state, trs))
 
 
 def get(name: str) -> Method:

@@ -5,11 +5,11 @@
 - Return labels: Z^pi(s, a) of every collected transition (`abstraction.returns_to_go`,
   bootstrapped with the target critic) and the running return range.
 - The step: Eq. 2's auxiliary reward from the anchor-sampling kernel is added to the batch's
-  reward, SAC updates with the KL term of Eq. 3 as its actor term (`kl_term`; SeRO's
-  consolidation for method sero), and the encoder and discriminator take one step on Eq. 1.
+  reward, SAC updates with the KL term of Eq. 3 as its actor term (`kl_term`; or a method's
+  own, e.g. SeRO's consolidation), and the encoder and discriminator take one step on Eq. 1.
 
-`make_retrainer(config, train_env, sac, anchor_set)` returns the pure functions; the method
-switch of `RetrainConfig` decides which parts run, on one code path. The anchor set is the one
+`make_retrainer(config, train_env, sac, anchor_set, actor_term)` returns the pure functions;
+the method switch of `RetrainConfig` decides which parts run, on one code path. The anchor set is the one
 saved beside pi_pre by its training phase (`make_anchor_collector`, `checkpoint.save_anchor_set`)
 or, when none was saved, collected the same way when retraining starts.
 """
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from srlar_jax import abstraction, aux_reward, envs, methods, networks, replay, sero
+from srlar_jax import abstraction, aux_reward, envs, networks, replay
 from srlar_jax.config import Config
 from srlar_jax.replay import Transition
 from srlar_jax.sac import SAC, ActorTerm, SACState
@@ -183,8 +183,10 @@ def make_label_value(config: Config, sac: SAC) -> Callable:
 
 
 def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
-                   anchor_set: AnchorSet | None = None) -> Retrainer:
-    """`anchor_set`: the one saved beside pi_pre; None collects one in `init`."""
+                   anchor_set: AnchorSet | None = None,
+                   actor_term: ActorTerm | None = None) -> Retrainer:
+    """`anchor_set`: the one saved beside pi_pre; None collects one in `init`. `actor_term`:
+    a method's own term of the actor loss (SeRO's consolidation), used where Eq. 3 is off."""
     r = config.retrain
     encoder = networks.Encoder(r.embed_dim, tuple(r.encoder_hidden))
     discriminator = networks.Discriminator(tuple(r.discriminator_hidden))
@@ -193,9 +195,6 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
     use_kl = r.uses_kl and r.kl_beta > 0
-    # SeRO's consolidation term needs nothing of the step: built once.
-    consolidation = (sero.consolidation_term(sac, r.sero.consol_coef)
-                     if methods.is_sero(r.method) and r.sero.consol_coef > 0 else None)
 
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)
@@ -378,7 +377,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 "retrain/return_min": rng.r_min, "retrain/return_max": rng.r_max,
                 "retrain/positive_edge": abstraction.positive_edge(rng.r_min, rng.r_max, K, P),
                 **enc_metrics}
-        actor_term = consolidation
+        term = actor_term
         if use_kl:
             kl_states = None
             if r.kl_where == "anchor_set":
@@ -387,11 +386,11 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 aset = rstate.anchor_set
                 kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                         aset.obs.shape[0])]
-            actor_term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update,
+            term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update,
                                  r.kl_log_std_floor, kl_states,
                                  None if rstate.switches is None else rstate.switches[1])
         with jax.named_scope("sac_update"):
-            sac_state, sac_metrics = sac.update(sac_state, batch, key, actor_term)
+            sac_state, sac_metrics = sac.update(sac_state, batch, key, term)
         return sac_state, rstate, {**sac_metrics, **metrics}
 
     return Retrainer(init, label_returns, label_episodes, observe_returns, update, aux_rewards,

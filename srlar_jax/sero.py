@@ -3,7 +3,8 @@
 Built from papers/sero-baseline-facts.md:
 
 - The actor has dropout after each hidden layer, on when acting and updating
-  (`make_sac(..., actor_dropout=...)`, set by the trainer for method "sero").
+  (`make_sac(..., actor_dropout=...)`, set by the trainer for method "sero"); `make_plugin`
+  is the rest of SeRO as the trainer calls it.
 - u(s), MC dropout: `num_passes` stochastic passes of the actor trunk; var_j, the sample
   variance of hidden unit j of the last hidden layer; v_j = var_j / (m_j + 1e-10) with m_j the
   running element-wise maximum of var_j over the training phase (frozen for retraining);
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from srlar_jax import networks
+from srlar_jax import methods, networks
 from srlar_jax.config import SeroConfig
 from srlar_jax.replay import Transition
 from srlar_jax.sac import SAC, ActorTerm, SACState
@@ -118,3 +119,30 @@ def make_sero(config: SeroConfig, sac: SAC) -> Sero:
         return trs.replace(reward=reward, uncertainty=u_s)
 
     return Sero(init, observe, label, u_of)
+
+
+def make_plugin(config: SeroConfig, sac: SAC, recover: bool,
+                variance_max: jax.Array | None = None) -> methods.Plugin:
+    """SeRO at the trainer's fixed points. Training phase: m_j from the states the policy
+    acts in, from the first training iteration on (not the prefill). Retraining
+    (`recover`): the frozen m_j `variance_max` of the training phase, u(s) and the reward's
+    -u(s') in each chunk, the consolidation term in the actor loss."""
+    sero = make_sero(config, sac)
+    if not recover:
+        def observe(state, sac_state, trs, key, prefill):
+            return jax.lax.cond(prefill, lambda: state,
+                                lambda: sero.observe(state, sac_state, trs.obs, key)), trs
+
+        return methods.Plugin(lambda: sero.init(variance_max), observe)
+    if variance_max is None:
+        raise ValueError("method 'sero' retrains a dropout actor trained with "
+                         "`--phase train --retrain.method sero`: initial_networks lacks "
+                         "its 'sero_variance_max'")
+
+    def label(state, sac_state, trs, key, prefill):
+        return state, sero.label(state, sac_state, trs, key)
+
+    return methods.Plugin(
+        lambda: sero.init(variance_max), label,
+        consolidation_term(sac, config.consol_coef) if config.consol_coef > 0 else None,
+        lambda batch: {"sero/uncertainty": jnp.mean(batch.uncertainty)})

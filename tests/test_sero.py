@@ -128,6 +128,41 @@ def test_sac_update_consolidates_towards_the_frozen_policy_where_certain():
         assert (gap(s) < 0.5 * gap(state)) == shrinks, (u, gap(s), gap(state))
 
 
+def test_retraining_plugin_labels_a_chunk_with_u_and_the_ood_penalty():
+    # u(s) into `uncertainty`, c_aux * -u(s') added to the reward where s' is OOD, both from
+    # the frozen original actor (the reference policy, here unlike the live one); the formula
+    # is the NumPy reference's, on the actor's dropout features.
+    sac = make_sac(3, 2, SACConfig(policy_hidden=(8, 6), critic_hidden=(4,),
+                                   normalize_observations=False), actor_dropout=0.3)
+    state = sac.init(jax.random.PRNGKey(0))
+    state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(1)).policy_params)
+    vm = np.linspace(0.01, 0.1, 6).astype(np.float32)
+    cfg = SeroConfig(num_passes=4, aux_coef=2.0)
+    plugin = sero.make_plugin(cfg, sac, recover=True, variance_max=vm)
+    ks = jax.random.split(jax.random.PRNGKey(2), 3)
+    obs, next_obs = (jax.random.normal(k, (2, 5, 3)) for k in ks[:2])
+    ood = jnp.asarray([[1, 0, 1, 1, 0], [0, 0, 1, 0, 1]], jnp.float32)
+    z = jnp.zeros((2, 5))
+    trs = Transition(obs, jnp.zeros((2, 5, 2)), jnp.full((2, 5), 0.5), next_obs, z, z, ood, z, z, z)
+    st, out = plugin.store(plugin.init(), state, trs, ks[2], False)
+    np.testing.assert_array_equal(st.variance_max, vm)
+
+    def u_ref(o, key):
+        feats = np.stack([np.asarray(sac.actor.apply(
+            state.reference_policy_params, o.reshape(-1, 3), deterministic=False,
+            return_features=True, rngs={"dropout": k})[2])
+            for k in jax.random.split(key, cfg.num_passes)])
+        return _numpy_u(feats, vm).reshape(2, 5)
+
+    k_s, k_next = jax.random.split(ks[2])
+    u_s, u_next = u_ref(obs, k_s), u_ref(next_obs, k_next)
+    assert np.all(u_next > 0) and np.all(u_next <= 1)
+    np.testing.assert_allclose(out.uncertainty, u_s, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(out.reward, 0.5 - 2.0 * u_next * np.asarray(ood),
+                               rtol=1e-5, atol=1e-6)
+    assert plugin.actor_term is not None and set(plugin.metrics(out)) == {"sero/uncertainty"}
+
+
 def test_sero_config_is_validated_and_preset_per_task():
     assert config_lib.preset("halfcheetah", "demo", protocol="fast").retrain.sero.aux_coef == 3.0
     assert config_lib.preset("walker2d", "demo", protocol="fast").retrain.sero.consol_coef == 0.3

@@ -72,7 +72,7 @@ class RunState:
     env_steps: jax.Array  # int32: env steps taken so far (prefill included)
     key: jax.Array
     retrain: Any = None  # retrain.RetrainState in phase "recover", else None
-    sero: Any = None  # sero.SeroState for method "sero" (both phases), else None
+    sero: Any = None  # the method plug-in's state: sero.SeroState for method "sero", else None
 
 
 class Stages(NamedTuple):
@@ -226,12 +226,13 @@ def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
     return collect
 
 
-def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) -> tuple:
+def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None,
+                 plugin: methods.Plugin = methods.PLAIN) -> tuple:
     """The iteration's gradient steps: (`step((sac_state, rstate), (batch, key),
     train_encoder) -> ((sac_state, rstate), metrics)`, one step: SAC's, or retraining's with
-    `retrainer`; `updates(sac_state, rstate, batches, key)`, all of an iteration's)."""
+    `retrainer`, with the method `plugin`'s metrics; `updates(sac_state, rstate, batches,
+    key)`, all of an iteration's)."""
     recover = retrainer is not None
-    use_sero = methods.is_sero(config.retrain.method)
     every = config.retrain.encoder_update_every if recover and config.retrain.uses_aux_reward else 1
 
     def sgd_step(carry, xs, train_encoder=True):
@@ -241,9 +242,7 @@ def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) 
         else:
             with jax.named_scope("sac_update"):
                 sac_state, m = sac.update(sac_state, batch, key)
-        if use_sero and recover:
-            m = {**m, "sero/uncertainty": jnp.mean(batch.uncertainty)}
-        return (sac_state, rstate), m
+        return (sac_state, rstate), {**m, **plugin.metrics(batch)}
 
     def updates(sac_state, rstate, batches, key):
         """The iteration's grad_updates_per_iteration steps on `batches` (stacked), the encoder
@@ -274,24 +273,20 @@ def make_updates(config: Config, sac: SAC, retrainer: retrain.Retrainer | None) 
 
 
 def make_store(config: Config, buffer: ReplayBuffer, retrainer: retrain.Retrainer | None,
-               sero: sero_lib.Sero | None, shard_data: Callable = lambda tree: tree
+               plugin: methods.Plugin = methods.PLAIN, shard_data: Callable = lambda tree: tree
                ) -> Callable:
     """The chunk's store: `store(sac_state, rstate, sstate, buf, trs, key, prefill) ->
-    (sac_state, rstate, sstate, buf)`; `retrainer` in phase recover, `sero` for method sero."""
-    recover, use_sero = retrainer is not None, sero is not None
+    (sac_state, rstate, sstate, buf)`; `retrainer` in phase recover, `sstate` the method
+    `plugin`'s state."""
+    recover = retrainer is not None
     label_returns = recover and config.retrain.uses_aux_reward
     shards, n_envs = config.data_shards, config.num_envs
 
     def store(sac_state, rstate, sstate, buf, trs, key, prefill=False):
-        """Labels a time-major chunk with its returns-to-go or SeRO's uncertainties (where the
-        method needs them), updates the normaliser and inserts the chunk into the buffer.
-        `prefill`: the chunk's bool flag; SeRO's training phase records its variance map from
-        the first training iteration on, not in the prefill (docs/design-notes.md)."""
-        if use_sero and recover:
-            trs = sero.label(sstate, sac_state, trs, key)
-        elif use_sero:
-            sstate = jax.lax.cond(prefill, lambda: sstate,
-                                  lambda: sero.observe(sstate, sac_state, trs.obs, key))
+        """Shows a time-major chunk to the method's plug-in, labels it with its returns-to-go
+        (where the method needs them), updates the normaliser and inserts the chunk into the
+        buffer. `prefill`: the chunk's bool flag."""
+        sstate, trs = plugin.store(sstate, sac_state, trs, key, prefill)
         episode_labels = label_returns and config.retrain.return_label == "episode"
         if episode_labels:  # labelled when each episode ends, after the insert
             chunk, rows = trs, buffer.insert_rows(buf, config.unroll_length, n_envs)
@@ -333,14 +328,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         raise ValueError("phase 'recover' retrains the pretrained policy pi_pre: pass its "
                          "networks as initial_networks (see checkpoint.load_pretrained)")
     r = config.retrain
-    use_sero = methods.is_sero(r.method)
+    use_sero = methods.get(r.method).sero
     initial_networks = dict(initial_networks or {}) or None
     variance_max = initial_networks.pop("sero_variance_max", None) if initial_networks else None
     anchor_set = initial_networks.pop("anchor_set", None) if initial_networks else None
-    if recover and use_sero and variance_max is None:
-        raise ValueError("method 'sero' retrains a dropout actor trained with "
-                         "`--phase train --retrain.method sero`: initial_networks lacks "
-                         "its 'sero_variance_max'")
     # pi_pre as loaded: the retrainer's labels and anchor rollout use its critic, loaded or not.
     pretrained = initial_networks
     if recover:
@@ -349,17 +340,19 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                 + ([] if r.reset_temperature else ["log_alpha"]))
         initial_networks = {k: initial_networks[k] for k in keep}
     sac = make_sac(obs_size, env.action_size, config.sac, r.sero.dropout if use_sero else 0.0)
-    sero = sero_lib.make_sero(r.sero, sac) if use_sero else None
-    retrainer = (retrain.make_retrainer(config, config.make_env("train"),
-                                        sac, anchor_set) if recover else None)
-    sgd_step, updates = make_updates(config, sac, retrainer)
+    # The one place the trainer asks which method runs: SeRO's plug-in, or none.
+    plugin = (sero_lib.make_plugin(r.sero, sac, recover, variance_max) if use_sero
+              else methods.PLAIN)
+    retrainer = (retrain.make_retrainer(config, config.make_env("train"), sac, anchor_set,
+                                        plugin.actor_term) if recover else None)
+    sgd_step, updates = make_updates(config, sac, retrainer, plugin)
     buffer = ReplayBuffer(config.buffer_size, config.data_shards)
     shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
     v_reset = jax.vmap(env.reset)
     evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
     collect = make_collector(config, env, sac, shard_data)
-    store = make_store(config, buffer, retrainer, sero, shard_data)
+    store = make_store(config, buffer, retrainer, plugin, shard_data)
 
     def example_transition():
         z = jnp.zeros(())
@@ -380,7 +373,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                 reference_policy_params=initial_networks["policy_params"],
                 reference_normalizer=initial_networks["normalizer"])
         rstate = retrainer.init(sac_state.replace(**pretrained), k_ret) if recover else None
-        sstate = sero.init(variance_max) if use_sero else None
+        sstate = plugin.init()
         env_shape = jax.eval_shape(lambda k: v_reset(jax.random.split(k, n_envs)), key)
         env_state = shard_data(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), env_shape))
         buf = buffer.init(example_transition())
