@@ -675,3 +675,23 @@ def reset_where_done(done: jax.Array, start: State, state: State) -> State:
     """Batched auto-reset: envs whose `done` is set continue from their `start` state."""
     pick = lambda s, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), s, n)
     return jax.tree.map(pick, start, state)
+
+
+def rollout(env: RecoveryEnv, act: Callable, key: jax.Array, num_episodes: int, num_steps: int,
+            fold: Callable, init: Callable, shard_data: Callable = lambda tree: tree):
+    """`num_episodes` episodes of `num_steps` steps from fresh resets under `act(obs, key) ->
+    action`, one `lax.scan`: `fold(acc, action, next_state) -> (acc, out)` each step from
+    `init(reset_state)`. Returns (reset state, final acc, stacked outs). The keys: resets from
+    `split(key, num_episodes)`, actions from `split(fold_in(key, 1), num_steps)`."""
+    state = shard_data(jax.vmap(env.reset)(jax.random.split(key, num_episodes)))
+
+    def one(carry, k):
+        state, acc = carry
+        action = act(state.obs, k)
+        nstate = shard_data(jax.vmap(env.step)(state, action))
+        acc, out = fold(acc, action, nstate)
+        return (nstate, acc), out
+
+    k_act = jax.random.split(jax.random.fold_in(key, 1), num_steps)
+    (_, acc), outs = jax.lax.scan(one, (state, init(state)), k_act)
+    return state, acc, outs

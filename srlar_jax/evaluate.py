@@ -260,24 +260,24 @@ class Rollout(NamedTuple):
 def make_rollout(env: envs.RecoveryEnv, sac: SAC, num_steps: int, num_episodes: int = 1):
     """A jit-compiled pure function (policy_params, normalizer, key) -> `Rollout` (device
     arrays) of `num_episodes` deterministic episodes of `num_steps` steps from fresh resets:
-    one `lax.scan`, nothing leaves the device per step. Keep the returned function to reuse
-    its compilation; `rollout` builds a new one on every call."""
+    `envs.rollout`, the trainer's evaluation loop, so the same key gives the trainer's
+    episodes. Keep the returned function to reuse its compilation; `rollout` builds a new one
+    on every call."""
     n, t = int(num_episodes), int(num_steps)
     if n < 1 or t < 1:
         raise ValueError(f"num_episodes and num_steps must be >= 1, got {n} and {t}")
 
     def run(policy_params, normalizer, key) -> Rollout:
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-
-        def one(s, k):
+        def act(obs, k):
             # The key only draws a dropout actor's masks (SeRO acts with dropout on).
-            a = sac.policy(policy_params, normalizer, s.obs, k, deterministic=True)
-            s = jax.vmap(env.step)(s, a)
-            return s, (s.pipeline_state.q, s.reward, s.metrics["true_reward"], s.metrics["ood"],
-                       s.info["returned"], s.done, a)
+            return sac.policy(policy_params, normalizer, obs, k, deterministic=True)
 
-        _, (q, r, tr, ood, ret, done, a) = jax.lax.scan(one, state, jax.random.split(k_act, t))
+        def record(acc, a, s):
+            return acc, (s.pipeline_state.q, s.reward, s.metrics["true_reward"], s.metrics["ood"],
+                         s.info["returned"], s.done, a)
+
+        state, _, (q, r, tr, ood, ret, done, a) = envs.rollout(env, act, key, n, t, record,
+                                                                lambda state: None)
         first = lambda x0, xs: jnp.concatenate([x0[None], xs])
         return Rollout(first(state.pipeline_state.q, q), r, tr, first(state.metrics["ood"], ood),
                        first(state.info["returned"], ret), done, a)

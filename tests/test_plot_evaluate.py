@@ -184,6 +184,36 @@ def test_summarize_counts_returns_like_the_trainer():
     assert evaluate.episode_qpos(traj, 0).shape == (4, 3)
 
 
+@pytest.mark.parametrize("phase, dropout", [("train", 0.0), ("recover", 0.5)])
+def test_rollout_gives_the_trainers_evaluation_for_the_same_key(phase, dropout):
+    # One loop (envs.rollout) behind both: evaluate's episodes of a policy and key are the
+    # chunk evaluation's, so its figures match the metrics CSV's eval/ columns. The training
+    # phase's resets are random; a dropout actor's actions draw on the key too.
+    from srlar_jax import config as config_lib, train
+
+    cfg = config_lib.preset("probe", "demo", phase, protocol="fast", num_eval_envs=8,
+                            episode_length=40, sac=SACConfig(policy_hidden=(16,)))
+    env = cfg.make_env()
+    sac = make_sac(env.observation_size, env.action_size, cfg.sac, actor_dropout=dropout)
+    state = sac.init(jax.random.PRNGKey(3))
+    if phase == "recover":  # a bias on the torque's mean that turns 5 of the 8 over in time
+        p = state.policy_params["params"]["MLP_0"]["Dense_1"]
+        p["bias"] = p["bias"].at[1].set(1.4)
+    ev, _ = train.make_evaluation(cfg, env, sac)
+    key = jax.random.PRNGKey(7)
+    m = jax.device_get(jax.jit(ev)(state, key))
+    stats = evaluate.summarize(evaluate.rollout(env, sac, state.policy_params, state.normalizer,
+                                                key, num_steps=40, num_episodes=8))
+    mean = evaluate.mean_over_episodes(stats)
+    assert mean["num_returned"] == 8 if phase == "train" else 0 < mean["num_returned"] < 8
+    np.testing.assert_allclose(m["eval/return"], mean["return"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(m["eval/true_return"], np.mean([s["true_return"] for s in stats]),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(m["eval/episode_length"], np.mean([s["length"] for s in stats]))
+    np.testing.assert_allclose(m["eval/returned_fraction"], mean["num_returned"] / 8)
+    np.testing.assert_allclose(m["eval/steps_to_return"], mean["steps_to_return"], rtol=1e-6)
+
+
 def test_render_frames_are_not_blank_and_follow_the_body(shipped_hopper, hopper_frames):
     _, env, traj = shipped_hopper
     q = evaluate.episode_qpos(traj, 0)

@@ -124,16 +124,14 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
     n = config.num_eval_envs
 
     def evaluate(sac_state: SACState, key) -> dict:
-        """Deterministic-policy episodes from fresh resets; recovery figures included."""
-        state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
-        init = evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
-
-        def one(carry, k):
-            state, acc = carry
+        """Deterministic-policy episodes from fresh resets (`envs.rollout`, as
+        `evaluate.make_rollout` runs them); recovery figures included."""
+        def act(obs, k):
             # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
-            action = sac.policy(sac_state.policy_params, sac_state.normalizer, state.obs, k,
-                                deterministic=True)
-            nstate = shard_data(jax.vmap(env.step)(state, action))
+            return sac.policy(sac_state.policy_params, sac_state.normalizer, obs, k,
+                              deterministic=True)
+
+        def fold(acc, action, nstate):
             alive = acc["alive"]
             now_returned = nstate.info["returned"] > 0
             first_return = alive & now_returned & ~acc["returned"]
@@ -146,10 +144,12 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
                 returned=acc["returned"] | (alive & now_returned),
                 steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
             )
-            return (nstate, acc), None
+            return acc, None
 
-        k_act = jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
-        (_, acc), _ = jax.lax.scan(one, (state, init), k_act)
+        def init(state):
+            return evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
+
+        _, acc, _ = envs.rollout(env, act, key, n, config.episode_length, fold, init, shard_data)
         return evaluation_summary(acc)
 
     def evaluation_sums(alive, returned) -> dict:
