@@ -17,7 +17,7 @@ VARIANTS = {"train_sac": ("train", "sac"), "sac": ("recover", "sac"),
             "srlar_enc_once": ("recover", "srlar"), "srlar_shuffle": ("recover", "srlar")}
 # Retraining fields a variant changes beyond its method, from its config: srlar_enc_once steps
 # the encoder once an iteration (retrain.encoder_update_every = grad_updates_per_iteration);
-# srlar_shuffle pairs Eq. 1's rows by a shuffle (retrain.pairs), as srlar did until session 39.
+# srlar_shuffle pairs Eq. 1's rows by a shuffle (retrain.pairs), as srlar did before rotation pairs.
 RETRAIN_CHANGES = {"srlar_enc_once": lambda c: {"encoder_update_every": c.grad_updates_per_iteration},
                    "srlar_shuffle": lambda c: {"pairs": "shuffle"}}
 

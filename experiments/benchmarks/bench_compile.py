@@ -7,12 +7,13 @@
 The CLI compiles init (`Trainer.start`: networks, the anchor set, an empty buffer; no
 physics) and, in a thread beside it, the chunk. The chunk program's first call is the
 random-action prefill (its `prefill` argument True), so the first training step comes after
-the longer of init's compile and run and the chunk's compile, then the prefill. (Until session
-41 init held the prefill, a second compile of the physics step beside the chunk's.) By default
-(since session 42) the chunk is two programs (`train.compiled_chunk_parts`: the iterations,
-then the evaluation), compiled one after the other in that thread: the first step waits only
-on the training part's compile, and the evaluation's need only end before the first chunk
-does. With `--no-split-evaluation` the chunk is one program (`train.compiled_seed_functions`:
+the longer of init's compile and run and the chunk's compile, then the prefill. (Before
+experiments/results/2026-12-20-cpu-prefill-in-chunk init held the prefill, a second compile of
+the physics step beside the chunk's.) By default (since
+experiments/results/2026-12-20-cpu-split-evaluation) the chunk is two programs
+(`train.compiled_chunk_parts`: the iterations, then the evaluation), compiled one after the
+other in that thread: the first step waits only on the training part's compile, and the
+evaluation's need only end before the first chunk does. With `--no-split-evaluation` the chunk is one program (`train.compiled_seed_functions`:
 `Trainer.run_chunk`, the chunk's iterations and its evaluation). This script lowers and
 compiles, one after another in one process, for each variant (the training phase's plain
 SAC; retraining with srlar, from the shipped pi_pre as the CLI loads it), with the seeds axis
@@ -25,11 +26,11 @@ vmapped as the CLI does:
   training part (the default);
 - evaluate: `vmap(trainer.evaluate_chunk)`: the split's evaluation part;
 - init_prefill (only when named in --programs): `vmap(trainer.init)`, init with the prefill
-  in its own program, as the CLI compiled it until session 41.
+  in its own program, as the CLI compiled it before the prefill moved into the chunk.
 
 Each figure is the median of --repeats fresh compiles (`jax.clear_caches()` between them; no
 persistent compilation cache), in seconds, written to --out with the device kind.
-"chunk_minus_evaluate_s" (chunk - evaluate) was session 11's estimate of a chunk without the
+"chunk_minus_evaluate_s" (chunk - evaluate) is an older estimate of a chunk without the
 evaluation; "train_chunk_s" measures that program.
 """
 
@@ -68,7 +69,7 @@ def _compile_seconds(fn, args, options: dict) -> float:
 def bench_variant(name: str, args, option_sets: list[dict]) -> list[dict]:
     """One row per XLA option set: each program's median compile over --repeats rounds. Round r
     compiles the option sets in an order rotated by r, so that with repeats >= the number of
-    sets each set comes first once (a process's first compiles may be slower: session 39)."""
+    sets each set comes first once (a process's first compiles may be slower)."""
     phase, method = VARIANTS[name]
     cfg = variant_config(name, args.env, args.size, num_seeds=args.seeds)
     trainer = variant_trainer(cfg)

@@ -32,8 +32,8 @@ rewritten after each section so that a run cut short keeps what it finished:
    env steps each: time to the first training step, steady env steps/s and the final eval
    return. Ours starts as the CLI does, its chunk program compiling in a thread beside init
    (`compile_beside_init`; result files without it compiled after init), then running the
-   prefill as its first call (`prefill_seconds`; result files without it, before session 41,
-   ran the prefill in init's program). Our trainer can also be timed with several vmapped
+   prefill as its first call (`prefill_seconds`; result files without it, from before
+   experiments/results/2026-12-20-cpu-prefill-in-chunk, ran the prefill in init's program). Our trainer can also be timed with several vmapped
    seeds (--seeds 1 2).
 3. Peak device memory (`memory_stats()`, where the backend reports it; None on a CPU). The peak
    is process-wide and only grows, so the snapshot after each section bounds everything run
@@ -546,7 +546,7 @@ def sac_table(brax: dict | None, ours: list[dict], physics: float | None = None)
             continue
         sps = r["steady_env_steps_per_second"]
         ratio = sps / base if base else None
-        memory = r.get("program_memory_bytes")  # absent from files of before session 36
+        memory = r.get("program_memory_bytes")  # absent from older result files
         lines.append(f"| {what}, {r['num_seeds']} seed(s) | {_fmt(sps, ',.0f')} | "
                      f"{_fmt(ratio, '.2f')} | {_fmt(of_physics(sps / r['num_seeds']), '.2f')} | "
                      f"{_fmt(r['time_to_first_step'])} | {_fmt(r['total_seconds'])} | "
