@@ -21,7 +21,6 @@ normaliser (SeRO's SAC has none) set every m_j in a CPU check (`train.make_train
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -82,33 +81,43 @@ class SeroState:
     variance_max: jax.Array  # (hidden,): m_j
 
 
-class Sero(NamedTuple):
-    init: Callable[[jax.Array | None], SeroState]  # (frozen m_j or None) -> state
-    observe: Callable  # training phase: (sero_state, sac_state, obs, key) -> sero_state
-    label: Callable  # retraining: (sero_state, sac_state, trs, key) -> trs
-    uncertainty: Callable  # (sero_state, params, normalizer, obs, key) -> u
-
-
-def make_sero(config: SeroConfig, sac: SAC) -> Sero:
+def make_plugin(config: SeroConfig, sac: SAC, recover: bool,
+                variance_max: jax.Array | None = None) -> methods.Plugin:
+    """SeRO at the trainer's fixed points. Training phase: m_j from the states the policy
+    acts in, from the first training iteration on (not the prefill). Retraining
+    (`recover`): the frozen m_j `variance_max` of the training phase, u(s) and the reward's
+    -u(s') in each chunk, the consolidation term in the actor loss."""
     hidden = sac.config.policy_hidden[-1]
 
-    def init(variance_max=None) -> SeroState:
+    def init() -> SeroState:
         vm = (jnp.full((hidden,), VARIANCE_MAX_INIT) if variance_max is None
               else jnp.asarray(variance_max, jnp.float32))
         return SeroState(vm)
 
-    def observe(st: SeroState, sac_state: SACState, obs, key) -> SeroState:
-        """m_j <- max(m_j, var_j(s)) over the states the current policy acts in."""
-        o = sac.normalize(sac_state.normalizer, obs.reshape(-1, obs.shape[-1]))
-        var = feature_variance(sac.actor, sac_state.policy_params, o, key, config.num_passes)
-        return st.replace(variance_max=jnp.maximum(st.variance_max, jnp.max(var, axis=0)))
+    if not recover:
+        def observe(st: SeroState, sac_state: SACState, trs: Transition, key, prefill):
+            """m_j <- max(m_j, var_j(s)) over the states the current policy acts in."""
+            def seen() -> SeroState:
+                obs = trs.obs
+                o = sac.normalize(sac_state.normalizer, obs.reshape(-1, obs.shape[-1]))
+                var = feature_variance(sac.actor, sac_state.policy_params, o, key,
+                                       config.num_passes)
+                return st.replace(variance_max=jnp.maximum(st.variance_max, jnp.max(var, axis=0)))
+
+            return jax.lax.cond(prefill, lambda: st, seen), trs
+
+        return methods.Plugin(init, observe)
+    if variance_max is None:
+        raise ValueError("method 'sero' retrains a dropout actor trained with "
+                         "`--phase train --retrain.method sero`: initial_networks lacks "
+                         "its 'sero_variance_max'")
 
     def u_of(st: SeroState, params, normalizer, obs, key):
         var = feature_variance(sac.actor, params, sac.normalize(normalizer, obs), key,
                                config.num_passes)
         return uncertainty(var, st.variance_max)
 
-    def label(st: SeroState, sac_state: SACState, trs: Transition, key) -> Transition:
+    def label(st: SeroState, sac_state: SACState, trs: Transition, key, prefill):
         """u(s) into `uncertainty` and c_aux * -u(s') added to the reward where s' is OOD,
         both with the frozen original actor (the reference policy)."""
         k_s, k_next = jax.random.split(key)
@@ -116,33 +125,9 @@ def make_sero(config: SeroConfig, sac: SAC) -> Sero:
         u_s = u_of(st, params, norm, trs.obs, k_s)
         u_next = u_of(st, params, norm, trs.next_obs, k_next)
         reward = trs.reward - config.aux_coef * u_next * trs.ood
-        return trs.replace(reward=reward, uncertainty=u_s)
-
-    return Sero(init, observe, label, u_of)
-
-
-def make_plugin(config: SeroConfig, sac: SAC, recover: bool,
-                variance_max: jax.Array | None = None) -> methods.Plugin:
-    """SeRO at the trainer's fixed points. Training phase: m_j from the states the policy
-    acts in, from the first training iteration on (not the prefill). Retraining
-    (`recover`): the frozen m_j `variance_max` of the training phase, u(s) and the reward's
-    -u(s') in each chunk, the consolidation term in the actor loss."""
-    sero = make_sero(config, sac)
-    if not recover:
-        def observe(state, sac_state, trs, key, prefill):
-            return jax.lax.cond(prefill, lambda: state,
-                                lambda: sero.observe(state, sac_state, trs.obs, key)), trs
-
-        return methods.Plugin(lambda: sero.init(variance_max), observe)
-    if variance_max is None:
-        raise ValueError("method 'sero' retrains a dropout actor trained with "
-                         "`--phase train --retrain.method sero`: initial_networks lacks "
-                         "its 'sero_variance_max'")
-
-    def label(state, sac_state, trs, key, prefill):
-        return state, sero.label(state, sac_state, trs, key)
+        return st, trs.replace(reward=reward, uncertainty=u_s)
 
     return methods.Plugin(
-        lambda: sero.init(variance_max), label,
+        init, label,
         consolidation_term(sac, config.consol_coef) if config.consol_coef > 0 else None,
         lambda batch: {"sero/uncertainty": jnp.mean(batch.uncertainty)})
