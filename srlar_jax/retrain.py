@@ -9,9 +9,10 @@
   own, e.g. SeRO's consolidation), and the encoder and discriminator take one step on Eq. 1.
 
 `make_retrainer(config, train_env, sac, anchor_set, actor_term)` returns the pure functions;
-the method switch of `RetrainConfig` decides which parts run, on one code path. The anchor set is the one
-saved beside pi_pre by its training phase (`make_anchor_collector`, `checkpoint.save_anchor_set`)
-or, when none was saved, collected the same way when retraining starts.
+the method switch of `RetrainConfig` decides which parts run, on one code path. The anchor set
+is the one saved beside pi_pre by its training phase (`make_anchor_collector`,
+`checkpoint.save_anchor_set`) or, when none was saved, collected the same way when retraining
+starts.
 """
 
 from __future__ import annotations
@@ -314,9 +315,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         """One retraining step: r_aux into the batch (Eq. 2), SAC with its actor term (Eq. 3,
         or SeRO's consolidation), the encoder on Eq. 1. With `train_encoder` False (a Python
         bool: the step of `retrain.encoder_update_every` that is not the first of its group)
-        the encoder and
-        the discriminator are left as they are and r_aux comes from a forward pass alone;
-        the keys are drawn as with it, so the same batch gets the same anchors and r_aux."""
+        the encoder and the discriminator are left as they are and r_aux comes from a forward
+        pass alone; the keys are drawn as with it, so the same batch gets the same anchors and
+        r_aux."""
         metrics = {}
         if r.uses_aux_reward:
             k_anchor, k_pair, k_rows, key = jax.random.split(key, 4)
@@ -386,9 +387,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 aset = rstate.anchor_set
                 kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                         aset.obs.shape[0])]
-            term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update,
-                                 r.kl_log_std_floor, kl_states,
-                                 None if rstate.switches is None else rstate.switches[1])
+            term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor,
+                           kl_states, None if rstate.switches is None else rstate.switches[1])
         with jax.named_scope("sac_update"):
             sac_state, sac_metrics = sac.update(sac_state, batch, key, term)
         return sac_state, rstate, {**sac_metrics, **metrics}
