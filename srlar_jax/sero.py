@@ -16,7 +16,8 @@ Built from papers/sero-baseline-facts.md:
 SeRO's code keeps m_j per call over whatever batch it is given (acting states and replay
 batches); here m_j is the maximum over every state the training phase acts in, from its
 first training iteration on: not in the random-action prefill, whose unsettled observation
-normaliser (SeRO's SAC has none) set every m_j in a CPU check (`train.make_trainer`'s `store`).
+normaliser (SeRO's SAC has none) set every m_j in a CPU check (`make_plugin`'s training-phase
+store; docs/design-notes.md).
 """
 
 from __future__ import annotations
