@@ -6,6 +6,9 @@ chunk, its kernels summed by the stage whose named scope launched them.
         --min-replay-size 64 --max-replay-size 4096 --variants sac --out /tmp/trace.json  # CPU
     python3 experiments/benchmarks/trace_chunk.py --train-args '--env ant --retrain.methods srlar sac \
         --num-seeds 10' --out $OUT/trace.json      # the program that train command would run
+    python3 experiments/benchmarks/trace_chunk.py --iterations 40 --train-args \
+        '--env ant --retrain.method srlar' '--env ant --retrain.methods srlar aux_only kl_only sac \
+        --num-seeds 20' --out $OUT/replicas.json   # 1 and 20 replicas: aggregate updates/s
 
 For each variant (--variants: the training phase's SAC, and SRL-AR retraining from the shipped
 Ant pi_pre with the encoder on every update) and each set of XLA options (--xla-options, JSON
@@ -14,7 +17,9 @@ objects; `{}` is XLA's defaults), it builds our trainer at `bench_throughput.py`
 (`train.compiled_chunk_parts`, no evaluation) of --iterations iterations, runs it once to warm
 up, times --repeats runs, then runs it once more under `jax.profiler.trace` and reads the trace.
 With --train-args it traces instead the training chunk that `python -m srlar_jax.train ARGS`
-would build (its env, protocol, methods and seeds), at --iterations iterations:
+would build (its env, protocol, methods and seeds), at --iterations iterations, for each ARGS
+given, in their order; each row has its aggregate gradient updates/s (replicas x updates), and
+the log its ratio to the first row's:
 
 - device busy time: the union of the intervals in which a kernel (or copy) runs on the GPU,
   against the wall time of the traced call: a busy fraction well below 1 means the GPU waits
@@ -256,11 +261,13 @@ def train_command_config(train_args: str):
     return cfg, "+".join(cfg.retrain.methods or (cfg.retrain.method,))
 
 
-def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
+def trace_variant(args, method: str, xla: dict, xla_index: int = 0,
+                  train_args: str | None = None) -> dict:
     from srlar_jax import cli, pretrained, train as train_lib
 
-    if args.train_args:
-        cfg, method = train_command_config(args.train_args)
+    if train_args:
+        cfg, method = train_command_config(train_args)
+        method = f"{method}_x{cfg.num_seeds}"
     else:
         bargs = bench.parse_args([
             "--out", "unused", "--sac-num-envs", str(args.num_envs), "--sac-batch",
@@ -314,11 +321,13 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
                            "wt") as f:
                 f.write(hlo_text)
     med = statistics.median(times)
+    updates_per_second = cfg.num_seeds * cfg.grad_updates_per_iteration * args.iterations / med
     finite = bool(np.all(np.isfinite(np.asarray(m["sac/critic_loss"]))))
     st = trace.get("lines", {}).get("streams", {})
     bench.log(f"  {method} {xla or 'defaults'}: {1e3 * med / args.iterations:.2f} ms an "
               f"iteration untraced ({cfg.steps_per_iteration * args.iterations / med:,.0f} env "
-              f"steps/s a seed, {cfg.num_seeds} seed(s)), traced {1e3 * traced / args.iterations:.2f}; device busy "
+              f"steps/s a seed, {cfg.num_seeds} seed(s), {updates_per_second:,.0f} updates/s in "
+              f"all), traced {1e3 * traced / args.iterations:.2f}; device busy "
               f"{st.get('busy_ms_per_iteration', float('nan')):.2f} ms, "
               f"{st.get('events_per_iteration', float('nan')):.0f} kernels an iteration; "
               f"lines {trace.get('device_threads')}")
@@ -334,12 +343,13 @@ def trace_variant(args, method: str, xla: dict, xla_index: int = 0) -> dict:
             bench.log(f"      {sc:24s} {w['ms_per_iteration']:7.3f} ms {w['share']:6.1%} "
                       f"{w['events_per_iteration']:7.1f} events")
     return {"method": method, "xla_options": xla, "num_envs": cfg.num_envs,
-            "num_seeds": cfg.num_seeds, "train_args": args.train_args,
+            "num_seeds": cfg.num_seeds, "train_args": train_args,
             "batch_size": cfg.batch_size, "grad_updates_per_iteration":
             cfg.grad_updates_per_iteration, "iterations": args.iterations,
             "init_seconds": t1 - t0, "compile_seconds": t2 - t1, "prefill_seconds": t3 - t2,
             "chunk_seconds": times, "median_ms_per_iteration": 1e3 * med / args.iterations,
             "env_steps_per_second": cfg.steps_per_iteration * args.iterations / med,
+            "updates_per_second": updates_per_second,
             "traced_seconds": traced, "critic_loss_finite": finite,
             "hlo_instructions_scoped": len(hlo), "trace": trace}
 
@@ -358,9 +368,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-replay-size", type=int, default=4_000_000)
     p.add_argument("--iterations", type=int, default=20, help="Iterations of the traced chunk.")
     p.add_argument("--repeats", type=int, default=3, help="Untraced timed chunks.")
-    p.add_argument("--train-args", metavar="ARGS",
-                   help="Trace the chunk of `python -m srlar_jax.train ARGS` (one string) instead "
-                        "of the bench settings (--variants, sizes and replay sizes unused).")
+    p.add_argument("--train-args", metavar="ARGS", nargs="+",
+                   help="Trace the chunk of `python -m srlar_jax.train ARGS` (one string each) "
+                        "instead of the bench settings (--variants, sizes and replay sizes unused).")
     p.add_argument("--keep-trace", metavar="DIR",
                    help="Copy each perfetto trace (under 15 MiB) into this folder.")
     args = p.parse_args(argv)
@@ -369,9 +379,15 @@ def main(argv=None) -> int:
               "platform": dev.platform, "versions": bench.package_versions(),
               "args": vars(args), "rows": []}
     for i, xla in enumerate(args.xla_options):
-        for method in (["train_args"] if args.train_args else args.variants):
+        runs = ([("train_args", a) for a in args.train_args] if args.train_args
+                else [(v, None) for v in args.variants])
+        for method, train_args in runs:
             try:
-                result["rows"].append(trace_variant(args, method, xla, i))
+                result["rows"].append(trace_variant(args, method, xla, i, train_args))
+                first = next(r for r in result["rows"] if "updates_per_second" in r)
+                bench.log(f"  {result['rows'][-1]['method']}: "
+                          f"{result['rows'][-1]['updates_per_second'] / first['updates_per_second']:.2f}x "
+                          f"the aggregate updates/s of {first['method']}")
             except Exception as e:  # keep the other rows
                 import traceback
                 result["rows"].append({"method": method, "xla_options": xla,
