@@ -22,7 +22,6 @@ store; docs/design-notes.md).
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 from flax import struct

@@ -378,9 +378,9 @@ def main(argv=None) -> int:
     result = {"command": " ".join([sys.executable, *sys.argv]), "device_kind": dev.device_kind,
               "platform": dev.platform, "versions": bench.package_versions(),
               "args": vars(args), "rows": []}
+    runs = ([("train_args", a) for a in args.train_args] if args.train_args
+            else [(v, None) for v in args.variants])
     for i, xla in enumerate(args.xla_options):
-        runs = ([("train_args", a) for a in args.train_args] if args.train_args
-                else [(v, None) for v in args.variants])
         for method, train_args in runs:
             try:
                 result["rows"].append(trace_variant(args, method, xla, i, train_args))
