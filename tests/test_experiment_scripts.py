@@ -61,6 +61,36 @@ def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
 
 
+def test_torch_sero_bench_refuses_to_run_without_pytorch(tmp_path):
+    try:
+        import torch  # noqa: F401
+        pytest.skip("PyTorch is importable here")
+    except ImportError:
+        pass
+    p = _run("benchmarks/bench_torch_sero.py", "--out", str(tmp_path / "t.json"), timeout=300)
+    assert p.returncode == 2 and "PyTorch is not importable" in p.stderr, p.stderr[-2000:]
+    assert not (tmp_path / "t.json").exists()
+
+
+def test_torch_sero_bench_uncertainty_is_seros_u():
+    torch = pytest.importorskip("torch")
+    import numpy as np
+    import jax.numpy as jnp
+    import bench_torch_sero
+    from srlar_jax import sero
+
+    actor = bench_torch_sero.build(torch, 11, 3, 32, 0.1)[0]()
+    s, var_max = torch.randn(5, 11), torch.rand(32) * 0.05 + 1e-3
+    torch.manual_seed(1)
+    u = actor.uncertainty(s, var_max, 30).numpy()[:, 0]
+    torch.manual_seed(1)  # the same 30 dropout masks, stacked: the reference's sample variance
+    with torch.no_grad():
+        feats = np.stack([actor.trunk(s).numpy() for _ in range(30)])
+    ref = sero.uncertainty(jnp.asarray(feats.var(0, ddof=1)), jnp.asarray(var_max.numpy()))
+    np.testing.assert_allclose(u, np.asarray(ref), atol=1e-5)
+    assert 0 < u.min() < 1  # the comparison is not only of values clipped at 1
+
+
 def test_compile_bench_puts_each_option_set_first_once_in_enough_rounds():
     import bench_compile
     for n in (1, 2, 3):
