@@ -79,6 +79,7 @@ def test_torch_sero_bench_uncertainty_is_seros_u():
     import bench_torch_sero
     from srlar_jax import sero
 
+    torch.manual_seed(0)
     actor = bench_torch_sero.build(torch, 11, 3, 32, 0.1)[0]()
     s, var_max = torch.randn(5, 11), torch.rand(32) * 0.05 + 1e-3
     torch.manual_seed(1)

@@ -1,6 +1,6 @@
 """SeRO's retraining step in eager PyTorch, laid out as SeRO's public code runs it (one env,
 one update of batch 256 per env step), timed on this machine: the anchor a user would run
-instead of ours. Written from ../shared/papers/sero-baseline-facts.md, not from SeRO's code.
+instead of ours. Written anew from what SeRO's code does; none of its code is copied.
 
     python3 experiments/benchmarks/bench_torch_sero.py --out $OUT/torch_sero.json        # a GPU
     python experiments/benchmarks/bench_torch_sero.py --iterations 20 --rounds 2 --out /tmp/t.json
