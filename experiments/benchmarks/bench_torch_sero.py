@@ -20,7 +20,6 @@ before each clock read):
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import platform
 import random
@@ -52,19 +51,22 @@ def build(torch, obs_size: int, action_size: int, hidden: int, dropout: float):
             log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
             return torch.distributions.Normal(self.mean(h), log_std.exp())
 
+        @staticmethod
+        def squashed_log_prob(d, x, a):
+            """log-probability of a = tanh(x) for x drawn from `d`."""
+            return (d.log_prob(x) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1, keepdim=True)
+
         def forward(self, s):
             """A tanh-squashed sample and its log-probability."""
             d = self.dist(s)
             x = d.rsample()
             a = torch.tanh(x)
-            logp = (d.log_prob(x) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1, keepdim=True)
-            return a, logp
+            return a, self.squashed_log_prob(d, x, a)
 
         def log_prob(self, s, a):
             """log pi(a | s) of a given squashed action."""
             a = a.clamp(-1 + 1e-6, 1 - 1e-6)
-            x = torch.atanh(a)
-            return (self.dist(s).log_prob(x) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1, keepdim=True)
+            return self.squashed_log_prob(self.dist(s), torch.atanh(a), a)
 
         @torch.no_grad()
         def uncertainty(self, s, var_max, num_passes: int):
@@ -100,7 +102,7 @@ class Sero:
 
     def __init__(self, torch, a, device):
         Actor, Critic = build(torch, a.obs_size, a.action_size, a.hidden, a.dropout)
-        self.torch, self.a, self.device = torch, a, device
+        self.torch, self.a = torch, a
         self.actor, self.frozen = Actor().to(device), Actor().to(device)
         self.frozen.load_state_dict(self.actor.state_dict())
         self.critic, self.target = Critic().to(device), Critic().to(device)
@@ -145,8 +147,9 @@ class Sero:
                 tp.data.copy_(tp.data * (1 - a.tau) + p.data * a.tau)
 
 
-def native_ant(env_name: str):
-    """Our sero model of `env_name` in native MuJoCo, at its recovery spawn."""
+def native_model(env_name: str):
+    """Our sero model of `env_name` in native MuJoCo, at the env's recovery spawn pose."""
+    import jax
     import mujoco
 
     from srlar_jax import envs
@@ -154,8 +157,7 @@ def native_ant(env_name: str):
     env = envs.make(env_name, "recover")
     m = env.mj_model
     d = mujoco.MjData(m)
-    q = env.recovery_qpos()
-    d.qpos[:] = envs.rest_on_floor(m, q, env.z_index) if env.rest_spawn_on_floor else q
+    d.qpos[:] = np.asarray(env.recovery_reset(jax.random.PRNGKey(0))[0], np.float64)
     mujoco.mj_forward(m, d)
     return mujoco, m, d
 
@@ -215,7 +217,7 @@ def main(argv=None):
         with torch.autograd.set_detect_anomaly(True):
             agent.update(*shipped_batch(), sero=True)
 
-    sim = native_ant(a.env) if "sero_env_step" in a.variants else None
+    sim = native_model(a.env) if "sero_env_step" in a.variants else None
     state = [np.zeros(a.obs_size, np.float32)]
 
     def env_step():
@@ -264,10 +266,9 @@ def main(argv=None):
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.machine()})"
     out = {"device": card, "torch": torch.__version__, "settings": vars(a) | {"out": str(a.out)},
            "rows": rows}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = a.out.with_suffix(a.out.suffix + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(a.out)
+    from srlar_jax import checkpoint
+
+    checkpoint.write_json(a.out, out)
     print(f"{card}, torch {torch.__version__}; wrote {a.out}")
 
 
