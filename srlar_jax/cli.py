@@ -8,8 +8,8 @@ The run directory holds `config.json`, `metrics.csv` (a row per chunk and seed),
 `checkpoints/` (orbax: the whole run state of the last chunks, buffer and env states included),
 `policy/` (the final SAC state of every seed; with `--policy-every N` also `policies/chunk_NNNNN`
 every N chunks) and `summary.json`. Each file is written whole or
-not at all. `--resume DIR` continues a run that was stopped or killed from its last checkpoint
-and ends as the unbroken run would (same parameters and metrics).
+not at all. `--resume DIR` continues a run that was stopped or killed from its last checkpoint,
+with the run's own command, and ends as the unbroken run would (same parameters and metrics).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import dataclasses
 import datetime
 import os
 import pathlib
+import shlex
 import subprocess
 import sys
 import textwrap
@@ -69,8 +70,9 @@ class RunOptions:
     policy changed during the run (e.g. experiments/archive/probe_kl_balance.py). 0: only the final
     policy/."""
     resume: Optional[str] = None
-    """Continue the run in this directory from its last checkpoint. The command's config must
-    equal the run's config.json (the differing fields are named otherwise)."""
+    """Continue the run in this directory from its last checkpoint, with the run's own command
+    (config.json) less --run-dir, --overwrite and --time-limit; flags given beside it come
+    after it and must leave the config as it was (the differing fields are named otherwise)."""
     coordinator: Optional[str] = None
     """Multi-host: the coordinator's host:port for `jax.distributed.initialize` (with
     --num-processes and --process-id); left out, a SLURM job of several tasks is detected."""
@@ -249,7 +251,9 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    pre = _pre_parse(list(sys.argv[1:] if argv is None else argv))
+    # A bare `--resume DIR` continues with the run's own command (rundir.resumed_argv).
+    argv = rundir.resumed_argv(list(sys.argv[1:] if argv is None else argv))
+    pre = _pre_parse(argv)
     # Before anything touches a device (parse asks for the backend).
     parallel.initialize(pre.coordinator, pre.num_processes, pre.process_id)
     args, size_note = parse(argv, pre)
@@ -299,7 +303,7 @@ def _main(argv=None) -> int:
             "--buffer-size, --num-envs or --num-seeds, or spread the run with --devices")
     initial, pre_meta = (None, {}) if source is None else pretrained_lib.load(source, cfg)
     pretrained_return = pre_meta.get("eval/return") if cfg.phase == "recover" else None
-    command = " ".join(["python -m srlar_jax.train"] + list(sys.argv[1:] if argv is None else argv))
+    command = " ".join(["python -m srlar_jax.train"] + [shlex.quote(a) for a in argv])
     devices = jax.devices()
     revision = git_revision()  # once, at start-up: the code this process loaded
     if args.resume is None:
@@ -307,7 +311,7 @@ def _main(argv=None) -> int:
             rundir.prepare(run_dir, args.overwrite)
         checkpoint.write_json(run_dir / "config.json", {
             "config": dataclasses.asdict(cfg), "size": size_note, "protocol": args.protocol,
-            "command": command,
+            "command": command, "argv": argv,
             "init_from": args.init_from, "git_revision": revision,
             "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"

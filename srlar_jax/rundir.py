@@ -14,6 +14,7 @@ import io
 import json
 import pathlib
 import re
+import shlex
 import shutil
 
 import jax
@@ -102,7 +103,47 @@ def check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
                         if k not in LAYOUT_FIELDS})
     if diff:
         raise RunDirError(f"--resume {run_dir}: the config differs from the run's: "
-                          + "; ".join(diff) + ". Repeat the run's command (config.json has it)")
+                          + "; ".join(diff) + ". Leave out the flags that change it "
+                          "(--resume DIR alone repeats the run's command)")
+
+
+# Options of one call, not of the run: a bare `--resume DIR` does not take them from the run.
+PER_CALL_OPTIONS = ("--run-dir", "--overwrite", "--time-limit", "--resume")
+_FLAG_OPTIONS = ("--overwrite",)  # the ones above that take no value
+
+
+def resumed_argv(argv: list[str]) -> list[str]:
+    """`argv` with the run's own arguments before it where it holds `--resume DIR` and DIR has
+    a config.json: the command that started the run less PER_CALL_OPTIONS, so that a bare
+    `--resume DIR` continues the run and a flag given now wins (a config flag that differs is
+    still refused by `check_resume`). Unchanged otherwise."""
+    run_dir = None
+    for i, a in enumerate(argv):
+        if a == "--resume" and i + 1 < len(argv):
+            run_dir = argv[i + 1]
+        elif a.startswith("--resume="):
+            run_dir = a.split("=", 1)[1]
+    if run_dir is None or not (pathlib.Path(run_dir) / "config.json").is_file():
+        return list(argv)
+    try:
+        meta = json.loads((pathlib.Path(run_dir) / "config.json").read_text())
+    except ValueError:
+        return list(argv)
+    saved = meta.get("argv")
+    if saved is None:  # runs from before config.json kept the argv: its command line
+        words = shlex.split(meta.get("command", ""))
+        saved = words[3:] if words[:3] == ["python", "-m", "srlar_jax.train"] else []
+    kept, skip = [], False
+    for a in saved:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in PER_CALL_OPTIONS:
+            skip = "=" not in a and name not in _FLAG_OPTIONS
+            continue
+        kept.append(a)
+    return kept + list(argv)
 
 
 def check_new(path: pathlib.Path, overwrite: bool) -> None:

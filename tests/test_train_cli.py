@@ -225,7 +225,8 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
             proc.kill()
             proc.wait()
             kills += 1
-            args = [*RESUME_RUN, "--resume", str(run)]
+            # The run's whole command again, then a bare --resume (the run's own command).
+            args = [*RESUME_RUN, "--resume", str(run)] if kills == 1 else ["--resume", str(run)]
             continue
         assert proc.wait() == 0, log.read_text()[-3000:]
         break
@@ -276,6 +277,29 @@ def test_cli_resume_refuses_a_changed_config(tmp_path):
     r = _cli(*RESUME_RUN, *TWO_CHUNKS, "--resume", str(run))
     assert r.returncode == 0, r.stderr
     assert [row["chunk"] for row in _data_rows(run / "metrics.csv")] == ["1", "2"]
+
+
+def test_a_bare_resume_takes_the_runs_command_less_the_per_call_options(tmp_path):
+    from srlar_jax import rundir
+
+    run = tmp_path / "run"
+    run.mkdir()
+    first = ["--env", "hopper", "--run-dir", str(run), "--time-limit=540", "--overwrite",
+             "--retrain.methods", "srlar", "sac", "--time-limit", "60", "--num-seeds", "4"]
+    (run / "config.json").write_text(json.dumps({"argv": first}))
+    kept = ["--env", "hopper", "--retrain.methods", "srlar", "sac", "--num-seeds", "4"]
+    assert rundir.resumed_argv(["--resume", str(run)]) == kept + ["--resume", str(run)]
+    given = ["--time-limit", "30", f"--resume={run}"]
+    assert rundir.resumed_argv(given) == kept + given  # given after: they win
+    # Runs from before config.json kept the argv: the command line, split as a shell would.
+    (run / "config.json").write_text(json.dumps({"command": "python -m srlar_jax.train "
+                                                 "--env ant --run-dir 'a b' --num-seeds 2"}))
+    assert rundir.resumed_argv(["--resume", str(run)]) == ["--env", "ant", "--num-seeds", "2",
+                                                           "--resume", str(run)]
+    # No run there, or no --resume: unchanged (check_resume refuses the former by name).
+    assert rundir.resumed_argv(["--resume", str(tmp_path / "none")]) == [
+        "--resume", str(tmp_path / "none")]
+    assert rundir.resumed_argv(["--env", "ant"]) == ["--env", "ant"]
 
 
 def test_a_run_from_before_a_config_field_existed_resumes_at_its_default(tmp_path):
