@@ -4,7 +4,9 @@ A run directory written by `python -m srlar_jax.train` holds `config.json` ({"co
 full Config, "git_revision", "device_kind", ...}), `metrics.csv` (one row per chunk and seed)
 and, once the program ended, `summary.json`. Runs are grouped by (task, retraining method);
 a group may span several directories, and every (directory, seed index) is one seed.
-Only numpy and the standard library are used (no JAX), so the reports run anywhere.
+Only numpy, the standard library and srlar_jax.methods are used (no JAX), so the reports run
+anywhere. The blocks of a run that sweeps Eq. 3's beta (retrain.kl_betas) are methods of their
+own here, labelled "srlar beta 0.01" (`srlar_jax.methods.block_labels`).
 """
 
 from __future__ import annotations
@@ -17,11 +19,27 @@ from typing import Any
 
 import numpy as np
 
+from srlar_jax import methods as method_table  # plain Python, no JAX
+
 TASKS = ("ant", "halfcheetah", "walker2d", "hopper")
 """Row order of the paper's tables."""
 METHODS = ("srlar", "sero", "sac", "aux_only", "kl_only")
 METHOD_LABELS = {"srlar": "SRL-AR", "sero": "SeRO", "sac": "SAC",
                  "aux_only": "Auxiliary Reward", "kl_only": "Regularization"}
+
+
+def method_label(name: str) -> str:
+    """A method's (or a beta sweep's block's) name in the tables: "SRL-AR", "SRL-AR beta 0.01"."""
+    base, _, beta = name.partition(" beta ")
+    return METHOD_LABELS.get(base, base) + (f" beta {beta}" if beta else "")
+
+
+def method_order(name: str) -> tuple[int, str]:
+    """Sort key: the paper's method order (METHODS), a sweep's blocks after their method's."""
+    base = name.partition(" beta ")[0]
+    return (METHODS.index(base) if base in METHODS else len(METHODS), name)
+
+
 DDOF = 0
 """Degrees of freedom of every std over seeds (0: the population std, numpy's default)."""
 
@@ -79,12 +97,14 @@ class Run:
     def by_method(self) -> list["Run"]:
         """A run with retrain.methods (several methods in one program, a block of seeds each)
         as one Run per method; a run of one method as itself."""
-        methods = self.config["retrain"].get("methods") or []
+        r = self.config["retrain"]
+        methods = r.get("methods") or []
         if not methods or self.of_method:
             return [self]
         block = self.config["num_seeds"] // len(methods)
+        labels = method_table.block_labels(methods, r.get("kl_betas") or [0] * len(methods))
         return [dataclasses.replace(self, of_method=m, program_seeds=len(self.seeds), seeds=tuple(
-            s for s in self.seeds if s.index // block == j)) for j, m in enumerate(methods)]
+            s for s in self.seeds if s.index // block == j)) for j, m in enumerate(labels)]
 
     @property
     def phase(self) -> str:

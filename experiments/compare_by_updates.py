@@ -58,7 +58,7 @@ def table(all_rows: list[dict]) -> str:
     lines = ["| method | setting | updates per seed | env steps per seed | mean ratio | "
              "seeds > 0.5 | training episodes returned | alpha |", "|---" * 8 + "|"]
     for r in all_rows:
-        label = _results.METHOD_LABELS.get(r["method"], r["method"])
+        label = _results.method_label(r["method"])
         lines.append(f"| {label} | {r['setting']} | {r['updates'] / 1e3:.1f}k | "
                      f"{r['env_steps'] / 1e3:.1f}k | {r['ratio']:.2f} | {r['above_half']} of "
                      f"{r['seeds']} | {r['train_returned']:.2f} | {r['alpha']:.2g} |")

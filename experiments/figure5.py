@@ -22,7 +22,7 @@ matplotlib.use("Agg")
 import _results as res
 import matplotlib.pyplot as plt
 import numpy as np
-from _results import DDOF, METHOD_LABELS, METHODS, RETURN, TASKS, Group
+from _results import DDOF, METHODS, RETURN, TASKS, Group
 
 TASK_TITLES = {"ant": "Ant", "halfcheetah": "HalfCheetah", "walker2d": "Walker2d",
                "hopper": "Hopper"}
@@ -46,9 +46,10 @@ def plot(groups: dict[tuple[str, str], Group], out: pathlib.Path) -> list[str]:
         raise res.RunDirError("no retraining (phase recover) run among the run directories")
     warnings = []
     fig, axes = plt.subplots(1, len(tasks), figsize=(max(4.2 * len(tasks), 6.4), 3.6), squeeze=False)
-    colors = {m: f"C{i}" for i, m in enumerate(METHODS)}
+    names = sorted(set(METHODS) | {m for _, m in groups}, key=res.method_order)
+    colors = {m: f"C{i}" for i, m in enumerate(names)}
     for ax, task in zip(axes[0], tasks):
-        for m in METHODS:
+        for m in names:  # the paper's methods, and a beta sweep's blocks after theirs
             if (task, m) not in groups:
                 continue
             steps, mean, band, what = curve(groups[(task, m)])
@@ -56,7 +57,7 @@ def plot(groups: dict[tuple[str, str], Group], out: pathlib.Path) -> list[str]:
                 warnings.append(f"{task}/{m}: its seeds share no eval env steps; not drawn")
                 continue
             x = steps / 1e6
-            ax.plot(x, mean, color=colors[m], label=f"{METHOD_LABELS[m]} ({what})")
+            ax.plot(x, mean, color=colors[m], label=f"{res.method_label(m)} ({what})")
             ax.fill_between(x, mean - band, mean + band, color=colors[m], alpha=0.2, lw=0)
         ax.set(title=TASK_TITLES.get(task, task), xlabel="env steps (M)",
                ylabel="eval return, OOD reward zeroed")

@@ -88,9 +88,11 @@ def scale_free_table(groups: dict[tuple[str, str], Group]) -> list[str]:
                      "AUC over env steps", "Ratio to pi_pre (normal env)",
                      f"Ratio, mean of the last {LAST_EVALS} evals", "Returned fraction",
                      "Steps to return"])
-    for task in [t for t in TASKS if any((t, m) in groups for m in METHODS)]:
-        for m in METHODS:
-            head = [TASK_LABELS[task], METHOD_LABELS[m]]
+    for task in [t for t in TASKS if any(k[0] == t for k in groups)]:
+        # The paper's methods, and the blocks of a beta sweep (retrain.kl_betas) after theirs.
+        names = set(METHODS) | {m for t, m in groups if t == task}
+        for m in sorted(names, key=res.method_order):
+            head = [TASK_LABELS[task], res.method_label(m)]
             if (task, m) not in groups:
                 lines.append(_row(head + [NOT_RUN] + [""] * 7))
                 continue
@@ -125,7 +127,7 @@ def runs_table(groups: dict[tuple[str, str], Group]) -> list[str]:
                      "Card", "Chunk seconds (sum)", "Last call's seconds (summary.json)",
                      "Env steps/s (all seeds of its program)", "Stopped by time limit", "Git revision"])
     for (task, m), g in sorted(groups.items(), key=lambda kv: (
-            TASKS.index(kv[0][0]) if kv[0][0] in TASKS else len(TASKS), METHODS.index(kv[0][1]))):
+            TASKS.index(kv[0][0]) if kv[0][0] in TASKS else len(TASKS), res.method_order(kv[0][1]))):
         for run in g.runs:
             steps = sorted({int(s.last("env_steps")) for s in run.seeds})
             secs = res.chunk_seconds(run)
@@ -133,7 +135,7 @@ def runs_table(groups: dict[tuple[str, str], Group]) -> list[str]:
             total = _summary_value(run, "total_seconds")
             stopped = _summary_value(run, "stopped_by_time_limit")
             lines.append(_row([
-                TASK_LABELS.get(task, task), METHOD_LABELS.get(m, m), str(run.path),
+                TASK_LABELS.get(task, task), res.method_label(m), str(run.path),
                 str(len(run.seeds)), ", ".join(str(s) for s in steps),
                 str(_summary_value(run, "device_kind") or run.meta.get("device_kind") or "n/a"),
                 f"{np.sum(secs):.1f}" if len(secs) else "n/a",

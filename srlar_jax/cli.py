@@ -314,9 +314,9 @@ def _main(argv=None) -> int:
             "command": command, "argv": argv,
             "init_from": args.init_from, "git_revision": revision,
             "devices": [str(d) for d in devices], "device_kind": devices[0].device_kind})
+    blocks = ", ".join(dict.fromkeys(cfg.retrain.seed_labels(cfg.num_seeds)))
     print(f"srlar_jax: {cfg.env} / phase {cfg.phase}"
-          + (f" / methods {', '.join(cfg.retrain.methods)} ({runner.per_method(cfg)} each, "
-             "one program)"
+          + (f" / methods {blocks} ({runner.per_method(cfg)} each, one program)"
              if cfg.retrain.methods else
              f" / method {cfg.retrain.method}"
              if cfg.phase == "recover" or methods.is_sero(cfg.retrain.method) else "")

@@ -77,10 +77,14 @@ class RetrainConfig:
     len(methods) seeds each (seed i runs methods[i // block], with the keys of seed i % block):
     srlar's program, each seed's aux reward and KL switched on or off by its method. Empty:
     every seed runs `method`."""
+    kl_betas: tuple[float, ...] = ()
+    """With methods: Eq. 3's beta of each block, in the order of methods (0 for aux_only and
+    sac), so that one program sweeps it; a method may then come more than once, at different
+    betas. Empty: kl_beta for every block with the KL."""
     pretrained: str = "shipped"
     """pi_pre: "shipped" (the policy shipped for --env) or a run's pretrained/ directory."""
     kl_beta: float = 0.1
-    """beta of Eq. 3 (srlar, kl_only)."""
+    """beta of Eq. 3 (srlar, kl_only; with methods, every block's unless kl_betas is given)."""
     kl_where: Literal["in_distribution", "everywhere", "anchor_set"] = "in_distribution"
     """States whose KL to pi_pre enters the actor loss: the batch's in-distribution states (by
     their own OOD flag), all of the batch's, or a fresh draw of pi_pre's anchor-set states each
@@ -171,6 +175,21 @@ class RetrainConfig:
             return (self.method,) * num_seeds
         block = num_seeds // len(self.methods)
         return tuple(m for m in self.methods for _ in range(block))
+
+    def block_betas(self) -> tuple[float, ...]:
+        """Eq. 3's beta of each block of `methods`: kl_betas, or kl_beta where the method has
+        the KL and 0 where it has none."""
+        return self.kl_betas or tuple(self.kl_beta if methods.get(m).kl else 0.0
+                                      for m in self.methods)
+
+    def seed_labels(self, num_seeds: int) -> tuple[str, ...]:
+        """Each seed's block label (`methods.block_labels`; metrics.csv's "method" column), or
+        `method` for all."""
+        if not self.methods:
+            return (self.method,) * num_seeds
+        block = num_seeds // len(self.methods)
+        return tuple(label for label in methods.block_labels(self.methods, self.block_betas())
+                     for _ in range(block))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -366,14 +385,28 @@ def validate(c: Config) -> None:
         bad = [m for m in r.methods if m not in methods.SRLAR_PROGRAM]
         _require(not bad, "retrain.methods",
                  f"can hold {', '.join(methods.SRLAR_PROGRAM)} (srlar's program), got {', '.join(map(repr, bad))}")
-        _require(len(set(r.methods)) == len(r.methods), "retrain.methods",
-                 f"names each method once, got {' '.join(r.methods)}")
+        if r.kl_betas:
+            _require(len(r.kl_betas) == len(r.methods), "retrain.kl_betas",
+                     f"gives one beta per method of retrain.methods ({len(r.methods)}), got "
+                     f"{len(r.kl_betas)}")
+            for m, b in zip(r.methods, r.kl_betas):
+                _require(_is_number(b) and math.isfinite(b) and b >= 0, "retrain.kl_betas",
+                         f"must be finite numbers >= 0, got {b!r}")
+                _require(methods.get(m).kl or b == 0, "retrain.kl_betas",
+                         f"gives {m} beta {b:g}, but {m} has no KL of Eq. 3: give it 0")
+        blocks = list(zip(r.methods, r.block_betas()))
+        _require(len(set(blocks)) == len(blocks), "retrain.methods",
+                 f"names each method once (or once per beta of retrain.kl_betas), got "
+                 f"{' '.join(r.methods)}")
         _require(r.method == methods.DEFAULT, "retrain.methods",
                  f"runs {methods.DEFAULT}'s program: leave retrain.method at {methods.DEFAULT} "
                  f"(got {r.method!r})")
         _require(c.phase == "recover", "retrain.methods", "is for phase recover")
         _require(c.num_seeds % len(r.methods) == 0, "retrain.methods",
                  f"needs num_seeds ({c.num_seeds}) to be a multiple of its {len(r.methods)} methods")
+    _require(not r.kl_betas or bool(r.methods), "retrain.kl_betas",
+             "gives the blocks of retrain.methods their betas; one method's beta is "
+             "retrain.kl_beta")
     _require_ints(r, ("num_bins", "anchors_per_bin", "embed_dim", "anchor_envs", "anchor_steps",
                       "encoder_update_every"), "retrain.")
     _require(c.grad_updates_per_iteration % r.encoder_update_every == 0,

@@ -25,11 +25,6 @@ class Method:
     """SeRO's dropout actor, u(s) and consolidation, with its own pi_pre (trained with
     `--phase train --retrain.method sero`)."""
 
-    @property
-    def switches(self) -> tuple[float, float]:
-        """(aux reward on, KL on) as the per-seed values of srlar's program."""
-        return float(self.aux_reward), float(self.kl)
-
 
 _ALL = (Method("srlar", aux_reward=True, kl=True),
         Method("aux_only", aux_reward=True, kl=False),
@@ -56,6 +51,13 @@ class Plugin(NamedTuple):
 
 # A method with nothing beyond SRL-AR's program (srlar, its ablations, plain SAC).
 PLAIN = Plugin(init=lambda: None, store=lambda state, sac_state, trs, key, prefill: (state, trs))
+
+
+def block_labels(names, betas) -> tuple[str, ...]:
+    """The label of each block of a retrain.methods run: its method's name, with " beta B" (its
+    Eq. 3 beta) where the run holds that method more than once."""
+    names = list(names)
+    return tuple(f"{m} beta {b:g}" if names.count(m) > 1 else m for m, b in zip(names, betas))
 
 
 def get(name: str) -> Method:

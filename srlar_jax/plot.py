@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 import srlar_jax
+from srlar_jax import methods as method_table
 
 
 class PlotError(ValueError):
@@ -181,7 +182,8 @@ def _run_title(run_dir: pathlib.Path) -> tuple[str, str | None]:
     method = retrain.get("method") if phase == "recover" else None
     parts = [str(cfg.get("env", "?")), f"phase {phase}"]
     if methods and isinstance(cfg.get("num_seeds"), int):
-        parts += [f"methods {', '.join(methods)}", f"{cfg['num_seeds'] // len(methods)} seed(s) each"]
+        labels = method_table.block_labels(methods, retrain.get("kl_betas") or [0] * len(methods))
+        parts += [f"methods {', '.join(labels)}", f"{cfg['num_seeds'] // len(methods)} seed(s) each"]
     else:
         parts += ([f"method {method}"] if method else []) + [f"{cfg.get('num_seeds', '?')} seed(s)"]
     return f"{run_dir.name}: " + " / ".join(parts), phase

@@ -30,14 +30,14 @@ from srlar_jax.replay import Transition
 from srlar_jax.sac import SAC, ActorTerm, SACState
 
 
-def kl_term(sac: SAC, beta: float, where: str = "in_distribution", start_update: int = 0,
-            log_std_floor: float = -5.0, kl_states=None, weight=None) -> ActorTerm:
+def kl_term(sac: SAC, beta, where: str = "in_distribution", start_update: int = 0,
+            log_std_floor: float = -5.0, kl_states=None) -> ActorTerm:
     """Eq. 3 as SAC's actor term: beta * KL(pi(.|s) || pi_pre(.|s)), pi_pre the state's frozen
     reference policy, averaged over the batch's states with obs_ood == 0 (`where`
     "in_distribution"), all of them ("everywhere"), or the raw states `kl_states`
     ("anchor_set"; required then, refused otherwise). Both log-stds are floored at
-    `log_std_floor`. The term is off (its KL still logged) before update `start_update`, and
-    scaled by `weight` (e.g. a seed's traced 0 or 1) where given."""
+    `log_std_floor`. The term is off (its KL still logged) before update `start_update`.
+    `beta` is a float or a traced scalar (a seed's own beta of retrain.methods)."""
     if (where == "anchor_set") != (kl_states is not None):
         raise ValueError("kl_term(where='anchor_set') takes the KL's states as kl_states; "
                          + ("pass them" if kl_states is None else
@@ -59,8 +59,6 @@ def kl_term(sac: SAC, beta: float, where: str = "in_distribution", start_update:
             ref_mean, ref_log_std, w = jax.lax.stop_gradient(
                 (*sac.actor.apply(state.reference_policy_params, ref_obs), w))
         scale = (state.num_updates >= start_update).astype(jnp.float32)
-        if weight is not None:
-            scale = scale * weight
 
         def term(policy_params, mean, log_std):
             floor = lambda ls: jnp.maximum(ls, log_std_floor)  # noqa: E731
@@ -104,9 +102,9 @@ class RetrainState:
     anchor_set: AnchorSet
     label_q_params: dict  # pi_pre's target critic, frozen: V(s') of the return labels
     pending: PendingEpisodes  # retrain.return_label "episode": the episodes being collected
-    # retrain.methods: this seed's (aux reward on, KL on), 0 or 1 each (`with_seed_methods`);
-    # None where every seed runs retrain.method.
-    switches: jax.Array | None = None
+    # retrain.methods: this seed's (Eq. 2's reward on: 0 or 1, Eq. 3's beta)
+    # (`with_seed_methods`); None where every seed runs retrain.method.
+    weights: jax.Array | None = None
 
 
 class Retrainer(NamedTuple):
@@ -195,7 +193,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         encoder, discriminator, r.lambda1, r.lambda2, r.distance)
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
-    use_kl = r.uses_kl and r.kl_beta > 0
+    use_kl = r.uses_kl and (max(r.block_betas()) if r.methods else r.kl_beta) > 0
 
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)
@@ -259,10 +257,10 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
         # sac_state holds all of pi_pre's networks here, its critic included.
-        switches = jnp.ones(2) if r.methods else None  # set per seed by `with_seed_methods`
+        weights = jnp.ones(2) if r.methods else None  # set per seed by `with_seed_methods`
         return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params,
                             PendingEpisodes.empty(config.num_envs, config.episode_length),
-                            switches)
+                            weights)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
         if r.return_range == "anchor_set":  # fixed at the anchor set's range by init
@@ -361,8 +359,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool, phi=phi,
                                         key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
-            if rstate.switches is not None:  # this seed's method (retrain.methods)
-                applies = applies & (rstate.switches[0] > 0)
+            if rstate.weights is not None:  # this seed's method (retrain.methods)
+                applies = applies & (rstate.weights[0] > 0)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
                 "retrain/aux_reward": jnp.mean(r_aux),
@@ -387,8 +385,9 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 aset = rstate.anchor_set
                 kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                         aset.obs.shape[0])]
-            term = kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor,
-                           kl_states, None if rstate.switches is None else rstate.switches[1])
+            beta = r.kl_beta if rstate.weights is None else rstate.weights[1]  # a seed's own
+            term = kl_term(sac, beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor,
+                           kl_states)
         with jax.named_scope("sac_update"):
             sac_state, sac_metrics = sac.update(sac_state, batch, key, term)
         return sac_state, rstate, {**sac_metrics, **metrics}

@@ -61,8 +61,8 @@ def record_compile_time(cache: str, cfg, seconds: float) -> None:
 
 
 def method_means(values, seed_methods, fmt: str) -> str:
-    """"srlar 1.0 / sac 2.0": each method's mean of per-seed `values`, in the order of the
-    methods' blocks."""
+    """"srlar 1.0 / sac 2.0": each method's (block label's) mean of per-seed `values`, in the
+    order of the methods' blocks."""
     values, of = np.asarray(values), np.asarray(seed_methods)
     return " / ".join(f"{m} {format(values[of == m].mean(), fmt)}" for m in dict.fromkeys(seed_methods))
 
@@ -234,6 +234,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
     seed_methods = cfg.retrain.seed_methods(cfg.num_seeds)
+    seed_labels = cfg.retrain.seed_labels(cfg.num_seeds)  # the method, or "srlar beta 0.01"
     by_method = bool(cfg.retrain.methods)
     t_train = time.time()
     stopped_early = False
@@ -289,7 +290,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
             chunk_times.append(dt - step.waited)  # the rate to expect of later chunks
             wall = time.time() - t0
             steps = int(np.asarray(m["env_steps"])[0])
-            rows = [{"chunk": c + 1, "seed": s, **({"method": seed_methods[s]} if by_method else {}),
+            rows = [{"chunk": c + 1, "seed": s, **({"method": seed_labels[s]} if by_method else {}),
                      "wall_time": round(wall, 3), "chunk_seconds": round(dt, 3),
                      "evaluation_seconds": round(step.evaluation_seconds, 3),
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
@@ -328,7 +329,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
             last = {k: np.asarray(v) for k, v in m.items()}
             line = f"[chunk {c + 1}/{cfg.num_chunks}] env steps {fmt_steps(steps)} | {fmt_steps(sps)} env steps/s | "
             if by_method:
-                of = lambda k, f: method_means(m[k], seed_methods, f)  # noqa: E731
+                of = lambda k, f: method_means(m[k], seed_labels, f)  # noqa: E731
                 line += f"eval return {of('eval/return', '.1f')} | returned {of('eval/returned_fraction', '.2f')}"
                 if pretrained_return:
                     line += f" | ratio {of('eval/return_ratio_to_pretrained', '.2f')}"
@@ -386,7 +387,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
         "git_revision": revision,
     }
     checkpoint.write_json(run_dir / "summary.json", summary)
-    score = (method_means(last["eval/return"], seed_methods, ".1f") if by_method
+    score = (method_means(last["eval/return"], seed_labels, ".1f") if by_method
              else f"{np.mean(last['eval/return']):.1f}")
     print(f"done in {fmt_time(summary['total_seconds'])}: eval return {score}, forward velocity "
           f"{np.mean(last['eval/forward_velocity']):.2f}; wrote {run_dir}", flush=True)

@@ -276,6 +276,30 @@ def test_a_run_of_several_methods_is_grouped_by_each_seeds_method(tmp_path):
     assert _results.env_steps_per_second(srlar) == pytest.approx(6 * 500 / CHUNK_SECONDS)
 
 
+def test_a_beta_sweeps_blocks_are_methods_of_their_own_in_every_report(tmp_path):
+    # retrain.kl_betas: srlar twice at two betas, then sac, one program. Each srlar block is a
+    # group of its own, labelled with its beta, in the tables, the runs table and Figure 5.
+    import figure5
+    import paper_tables
+
+    returns = np.array([[1.0] * 3, [2.0] * 3, [10.0] * 3, [20.0] * 3, [5.0] * 3, [7.0] * 3])
+    path = write_run(tmp_path / "ant-sweep", "ant", "srlar", returns, np.ones((6, 3)))
+    meta = json.loads((path / "config.json").read_text())
+    meta["config"]["retrain"].update(methods=["srlar", "srlar", "sac"], kl_betas=[0.1, 0.01, 0])
+    (path / "config.json").write_text(json.dumps(meta))
+    groups, skipped = _results.load_groups([path])
+    assert list(groups) == [("ant", "srlar beta 0.1"), ("ant", "srlar beta 0.01"), ("ant", "sac")]
+    np.testing.assert_array_equal(groups[("ant", "srlar beta 0.01")].finals("eval/return"),
+                                  [10.0, 20.0])
+    text = paper_tables.render(groups, skipped)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| Ant | SRL-AR beta 0.01 | 2 |")]
+    assert len(rows) == 1 and "15.00 ± 5.00 (n=2)" in rows[0]
+    assert "| Ant | SRL-AR beta 0.1 | 2 | 1.50 ± 0.50 (n=2)" in text
+    assert "| Ant | SRL-AR | not run |" in text  # no block at the default beta
+    assert text.count(f"| Ant | SRL-AR beta 0.01 | {path} |") == 1  # the runs table
+    assert figure5.plot(groups, tmp_path / "sweep.png") == []
+
+
 def test_compare_by_updates_counts_updates_and_splits_method_blocks(tmp_path):
     import compare_by_updates
 

@@ -13,11 +13,17 @@ PACKAGE = pathlib.Path(methods.__file__).parent
 
 def test_switches_are_the_papers_definitions_of_the_methods():
     # Table 2's ablations: SRL-AR has both terms, each ablation one, SAC and SeRO neither.
-    want = {"srlar": (1.0, 1.0), "aux_only": (1.0, 0.0), "kl_only": (0.0, 1.0),
-            "sac": (0.0, 0.0), "sero": (0.0, 0.0)}
-    assert {name: m.switches for name, m in methods.METHODS.items()} == want
+    want = {"srlar": (True, True), "aux_only": (True, False), "kl_only": (False, True),
+            "sac": (False, False), "sero": (False, False)}
+    assert {name: (m.aux_reward, m.kl) for name, m in methods.METHODS.items()} == want
     assert [name for name, m in methods.METHODS.items() if m.sero] == ["sero"]
     assert set(methods.SRLAR_PROGRAM) == set(want) - {"sero"}
+
+
+def test_a_block_label_names_the_beta_only_where_a_method_comes_twice():
+    assert methods.block_labels(["srlar", "srlar", "sac"], [0.1, 0.01, 0.0]) == (
+        "srlar beta 0.1", "srlar beta 0.01", "sac")
+    assert methods.block_labels(["srlar", "kl_only"], [0.1, 0.1]) == ("srlar", "kl_only")
 
 
 def test_the_config_offers_exactly_the_tables_methods():

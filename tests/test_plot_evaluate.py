@@ -382,6 +382,8 @@ def test_plot_title_names_each_method_of_a_methods_run(tmp_path):
 
     assert title({"method": "srlar", "methods": ["srlar", "sac"]}, 10).endswith(
         "ant / phase recover / methods srlar, sac / 5 seed(s) each")
+    assert title({"method": "srlar", "methods": ["srlar", "srlar"], "kl_betas": [0.1, 0.01]},
+                 4).endswith("methods srlar beta 0.1, srlar beta 0.01 / 2 seed(s) each")
     assert title({"method": "sero", "methods": []}, 5).endswith(
         "ant / phase recover / method sero / 5 seed(s)")
 

@@ -603,38 +603,44 @@ def _methods_step_inputs(seed):
     r = cfg.retrain
     kl = retrain.kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor)
     retrainer = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
-    assert retrainer.init(state, jax.random.PRNGKey(2)).switches.tolist() == [1.0, 1.0]
+    assert retrainer.init(state, jax.random.PRNGKey(2)).weights.tolist() == [1.0, 1.0]
     # pi_pre apart from the policy, so that the KL and its gradient are not 0.
     state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(99)).policy_params)
     return retrainer, sac, kl, state, rstate, batch, ood
 
 
 def test_a_seeds_method_switches_its_aux_reward_and_kl():
-    # retrain.methods: one srlar program, each seed's switches from its method. Each seed's SAC
-    # step equals SAC's own step on the batch its method would see: the reward with r_aux
-    # where the next state is OOD (srlar, aux_only) or without, the actor loss with the KL
-    # (srlar, kl_only) or without; the key is the one the step hands SAC.
+    # retrain.methods: one srlar program, each seed's (Eq. 2 on, Eq. 3's beta) from its block.
+    # Each seed's SAC step equals SAC's own step on the batch its method would see: the reward
+    # with r_aux where the next state is OOD (srlar, aux_only) or without, the actor loss with
+    # the KL at the block's beta (srlar, kl_only; srlar again at retrain.kl_betas' 0.01) or
+    # without; the key is the one the step hands SAC.
+    from srlar_jax import retrain
+
     retrainer, sac, kl, state, rstate, batch, ood = _methods_step_inputs(11)
     key = jax.random.PRNGKey(6)
     step = jax.jit(retrainer.update)
     k_anchor, _, _, k_sac = jax.random.split(key, 4)
     r_aux = retrainer.aux_rewards(state, rstate, batch, batch.obs, batch.action, k_anchor)
-    sac_steps = {True: jax.jit(functools.partial(sac.update, actor_term=kl)),
-                 False: jax.jit(sac.update)}
+    sac_steps = {0.1: jax.jit(functools.partial(sac.update, actor_term=kl)),
+                 0.01: jax.jit(functools.partial(sac.update, actor_term=retrain.kl_term(
+                     sac, 0.01, "in_distribution", 0, -5.0))),
+                 0.0: jax.jit(sac.update)}
     policies = []
-    for method in methods.SRLAR_PROGRAM:
-        aux_on, kl_on = methods.get(method).switches
-        got, _, m = step(state, rstate.replace(switches=jnp.asarray([aux_on, kl_on])), batch, key)
+    blocks = [(m, 0.1 if methods.get(m).kl else 0.0) for m in methods.SRLAR_PROGRAM]
+    for method, beta in blocks + [("srlar", 0.01)]:
+        aux_on = float(methods.get(method).aux_reward)
+        got, _, m = step(state, rstate.replace(weights=jnp.asarray([aux_on, beta])), batch, key)
         seen = batch.replace(reward=batch.reward + aux_on * ood * r_aux)
-        want, _ = sac_steps[bool(kl_on)](state, seen, k_sac)
+        want, _ = sac_steps[beta](state, seen, k_sac)
         for a, b in zip(jax.tree.leaves((got.policy_params, got.q_params, got.log_alpha)),
                         jax.tree.leaves((want.policy_params, want.q_params, want.log_alpha))):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=method)
         np.testing.assert_allclose(float(m["retrain/aux_reward_applied"]),
                                    float(jnp.mean(aux_on * ood * r_aux)), rtol=1e-5, atol=1e-8)
         policies.append(jax.tree.leaves(got.policy_params)[0])
-    # The four steps differ: each switch changes the update.
-    assert len({np.asarray(p).tobytes() for p in policies}) == 4
+    # The five steps differ: each switch and beta changes the update.
+    assert len({np.asarray(p).tobytes() for p in policies}) == 5
 
 
 def test_srlars_switches_on_leave_its_step_as_it_is_without_methods():
@@ -645,8 +651,9 @@ def test_srlars_switches_on_leave_its_step_as_it_is_without_methods():
     cfg, env, _ = _srlar_parts()
     alone = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
     key = jax.random.PRNGKey(8)
-    got = retrainer.update(state, rstate.replace(switches=jnp.ones(2)), batch, key)
-    want = alone.update(state, rstate.replace(switches=None), batch, key)
+    got = retrainer.update(state, rstate.replace(weights=jnp.asarray([1.0, cfg.retrain.kl_beta])),
+                           batch, key)
+    want = alone.update(state, rstate.replace(weights=None), batch, key)
     for a, b in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(want[:2])):
         np.testing.assert_array_equal(a, b)
 
@@ -668,8 +675,15 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
                                 jax.random.uniform(k[1], (16, env.action_size)), jnp.arange(16.0))
     trainer = train.make_trainer(cfg, {**_pi_pre(cfg), "anchor_set": anchors})
     start = train.compiled_seed_functions(trainer)[0]
-    switches = start(train.seed_keys(cfg)).retrain.switches
-    np.testing.assert_array_equal(switches, [[1, 1], [1, 1], [0, 0], [0, 0], [0, 1], [0, 1]])
+    weights = start(train.seed_keys(cfg)).retrain.weights
+    b = cfg.retrain.kl_beta
+    np.testing.assert_allclose(weights, [[1, b], [1, b], [0, 0], [0, 0], [0, b], [0, b]])
+    swept = dataclasses.replace(cfg, retrain=dataclasses.replace(
+        cfg.retrain, methods=("srlar", "srlar", "sac"), kl_betas=(0.1, 0.01, 0.0)))
+    assert swept.retrain.seed_labels(6) == ("srlar beta 0.1",) * 2 + ("srlar beta 0.01",) * 2 + (
+        "sac",) * 2
+    np.testing.assert_allclose(train.with_seed_methods(swept, start(train.seed_keys(cfg)))
+                               .retrain.weights, [[1, .1], [1, .1], [1, .01], [1, .01], [0, 0], [0, 0]])
     with pytest.raises(ValueError, match="retrain.methods"):
         train.make_train(cfg, _pi_pre(cfg))
     with pytest.raises(ValueError, match="retrain.methods"):
@@ -682,10 +696,17 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
     (("srlar", "sac"), {"num_seeds": 3}, "multiple"),
     (("srlar", "sac"), {"phase": "train"}, "phase recover"),
     (("srlar", "sac"), {"method": "sac"}, "leave retrain.method at srlar"),
+    (("srlar", "sac"), {"kl_betas": (0.1,)}, "one beta per method"),
+    (("srlar", "aux_only"), {"kl_betas": (0.1, 0.1)}, "aux_only has no KL of Eq. 3: give it 0"),
+    (("srlar", "srlar"), {"kl_betas": (0.1, 0.1)}, "once per beta"),
+    (("srlar", "kl_only"), {"kl_betas": (0.1, -1.0)}, "finite numbers >= 0"),
+    ((), {"kl_betas": (0.1,)}, "retrain.kl_beta"),
 ])
 def test_bad_retrain_methods_are_refused_by_name(methods, fields, match):
     base = _tiny("srlar")
-    retrain_fields = {"methods": methods, **({"method": fields.pop("method")} if "method" in fields else {})}
+    fields = dict(fields)
+    retrain_fields = {"methods": methods, **{k: fields.pop(k) for k in ("method", "kl_betas")
+                                             if k in fields}}
     with pytest.raises(config_lib.ConfigError, match=match):
         dataclasses.replace(base, num_seeds=fields.pop("num_seeds", 2),
                             retrain=dataclasses.replace(base.retrain, **retrain_fields), **fields)

@@ -355,3 +355,19 @@ def test_cli_runs_several_methods_in_one_program_and_labels_each_seed(tmp_path):
     assert applied["sac"] == [0.0] * 4 and max(applied["srlar"]) > 0  # sac's reward: no r_aux
     cfg = json.loads((run / "config.json").read_text())["config"]
     assert cfg["retrain"]["methods"] == ["srlar", "sac"]
+
+
+@pytest.mark.slow  # a retraining program of its own: minutes on 2 cores
+def test_cli_sweeps_eq3s_beta_in_one_program_and_labels_each_block(tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--env", "hopper", "--size", "demo", "--protocol", "fast", "--total-env-steps", "600",
+             "--num-evals", "2", "--episode-length", "30", "--retrain.methods", "srlar", "srlar",
+             "kl_only", "--retrain.kl-betas", "0.1", "0", "1e-3", "--num-seeds", "3",
+             "--run-dir", str(run))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert ("methods srlar beta 0.1, srlar beta 0, kl_only (1 seed each, one program)"
+            in r.stdout)
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [r["method"] for r in rows[:3]] == ["srlar beta 0.1", "srlar beta 0", "kl_only"]
+    assert json.loads((run / "config.json").read_text())["config"]["retrain"]["kl_betas"] == [
+        0.1, 0.0, 0.001]

@@ -597,13 +597,16 @@ def seed_layout(trainer: Trainer):
 
 
 def with_seed_methods(config: Config, run_state: RunState) -> RunState:
-    """A seeds-batched RunState with each seed's method switches of retrain.methods set
-    (`RetrainState.switches`); unchanged without retrain.methods."""
-    if not config.retrain.methods:
+    """A seeds-batched RunState with each seed's (Eq. 2 on, Eq. 3's beta) of retrain.methods
+    set (`RetrainState.weights`); unchanged without retrain.methods."""
+    r = config.retrain
+    if not r.methods:
         return run_state
-    switches = jnp.asarray([methods.get(m).switches for m in
-                            config.retrain.seed_methods(config.num_seeds)], jnp.float32)
-    return run_state.replace(retrain=run_state.retrain.replace(switches=switches))
+    block = config.num_seeds // len(r.methods)
+    weights = jnp.asarray([(float(methods.get(m).aux_reward), beta)
+                           for m, beta in zip(r.methods, r.block_betas())
+                           for _ in range(block)], jnp.float32)
+    return run_state.replace(retrain=run_state.retrain.replace(weights=weights))
 
 
 def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=(), in_axes=0,
