@@ -710,3 +710,41 @@ def test_bad_retrain_methods_are_refused_by_name(methods, fields, match):
     with pytest.raises(config_lib.ConfigError, match=match):
         dataclasses.replace(base, num_seeds=fields.pop("num_seeds", 2),
                             retrain=dataclasses.replace(base.retrain, **retrain_fields), **fields)
+
+
+def _whole_run(cfg):
+    """`cfg` run as the CLI runs it (start, the prefill, each chunk): (final run state, each
+    chunk's metrics stacked over chunks, the chunk program's traces)."""
+    trainer = train.make_trainer(cfg, _pi_pre(cfg))
+    start, chunk = train.compiled_seed_functions(trainer)
+    before = train.TRACE_COUNTS["run_chunk"]
+    rs, _ = chunk(start(train.seed_keys(cfg)), train.prefill_flag(trainer, True))
+    ms = []
+    for _ in range(cfg.num_chunks):
+        rs, m = chunk(rs, train.prefill_flag(trainer, False))
+        ms.append(m)
+    out = jax.device_get((rs, jax.tree.map(lambda *x: np.stack(x, axis=1), *ms)))
+    return (*out, train.TRACE_COUNTS["run_chunk"] - before)
+
+
+def test_a_beta_sweep_program_equals_a_run_at_each_of_its_betas():
+    # --retrain.methods srlar srlar --retrain.kl-betas 0.1 0.01: one program, one trace for its
+    # prefill and chunks; its second block is, to float tolerance, the run of srlar alone at
+    # kl_beta 0.01 (same keys), metrics and networks. (Its first block's step is srlar's at
+    # kl_beta 0.1 bit for bit: test_srlars_switches_on_leave_its_step_as_it_is_without_methods.)
+    base = _tiny("srlar")  # the KL on every state: the probe's flipped runs see few others
+    base = dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, kl_where="everywhere"))
+    sweep = dataclasses.replace(base, num_seeds=2, retrain=dataclasses.replace(
+        base.retrain, methods=("srlar", "srlar"), kl_betas=(0.1, 0.01)))
+    alone = dataclasses.replace(base, retrain=dataclasses.replace(base.retrain, kl_beta=0.01))
+    rs_s, m_s, traces = _whole_run(sweep)
+    rs_a, m_a, _ = _whole_run(alone)
+    assert traces == 1
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)  # noqa: E731
+    jax.tree.map(lambda s, a: close(s[1], a[0]), rs_s.sac.policy_params, rs_a.sac.policy_params)
+    for k in m_a:
+        np.testing.assert_allclose(m_s[k][1], m_a[k][0], rtol=1e-3, atol=1e-3, err_msg=k)
+    # The two betas make two runs (the same keys otherwise).
+    p = jax.tree.leaves(rs_s.sac.policy_params)[0]
+    assert not np.allclose(p[0], p[1])
+    assert m_s["sac/kl_to_pretrained"][0, -1] != m_s["sac/kl_to_pretrained"][1, -1]
