@@ -4,8 +4,8 @@ A run directory written by `python -m srlar_jax.train` holds `config.json` ({"co
 full Config, "git_revision", "device_kind", ...}), `metrics.csv` (one row per chunk and seed)
 and, once the program ended, `summary.json`. Runs are grouped by (task, retraining method);
 a group may span several directories, and every (directory, seed index) is one seed.
-Only numpy, the standard library and srlar_jax.methods are used (no JAX), so the reports run
-anywhere. The blocks of a run that sweeps Eq. 3's beta (retrain.kl_betas) are methods of their
+Only numpy, the standard library and srlar_jax.methods (plain Python) are used, no JAX: the
+reports run wherever the package is installed (`pip install -e .`) or on PYTHONPATH. The blocks of a run that sweeps Eq. 3's beta (retrain.kl_betas) are methods of their
 own here, labelled "srlar beta 0.01" (`srlar_jax.methods.block_labels`).
 """
 

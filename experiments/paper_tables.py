@@ -185,9 +185,13 @@ def render(groups: dict[tuple[str, str], Group], skipped: list[res.Run]) -> str:
         throughput, "",
         *runs_table(groups),
     ]
-    notes = [f"- {g.env}/{g.method} mixes configs (values in the Runs table's order): "
-             + "; ".join(diff)
-             for g in groups.values() if (diff := g.config_differences())]
+    sweeps = sorted({g.method for g in groups.values() if " beta " in g.method},
+                    key=res.method_order)
+    notes = [f"- {', '.join(sweeps)}: blocks of a sweep of Eq. 3's beta (retrain.kl_betas), in "
+             "the scale-free table only"] if sweeps else []
+    notes += [f"- {g.env}/{g.method} mixes configs (values in the Runs table's order): "
+              + "; ".join(diff)
+              for g in groups.values() if (diff := g.config_differences())]
     notes += [f"- {g.env}/{g.method}: seeds end at different env steps "
               f"({', '.join(f'{x:.0f}' for x in sorted(set(g.finals('env_steps'))))})"
               for g in groups.values() if len(set(g.finals("env_steps"))) > 1]

@@ -394,10 +394,10 @@ def validate(c: Config) -> None:
                          f"must be finite numbers >= 0, got {b!r}")
                 _require(methods.get(m).kl or b == 0, "retrain.kl_betas",
                          f"gives {m} beta {b:g}, but {m} has no KL of Eq. 3: give it 0")
-        blocks = list(zip(r.methods, r.block_betas()))
-        _require(len(set(blocks)) == len(blocks), "retrain.methods",
-                 f"names each method once (or once per beta of retrain.kl_betas), got "
-                 f"{' '.join(r.methods)}")
+        labels = methods.block_labels(r.methods, r.block_betas())
+        _require(len(set(labels)) == len(labels), "retrain.methods",
+                 f"names each method once (or once per beta of retrain.kl_betas, betas that "
+                 f"differ in their first 6 digits), got {', '.join(labels)}")
         _require(r.method == methods.DEFAULT, "retrain.methods",
                  f"runs {methods.DEFAULT}'s program: leave retrain.method at {methods.DEFAULT} "
                  f"(got {r.method!r})")

@@ -193,7 +193,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
         encoder, discriminator, r.lambda1, r.lambda2, r.distance)
     opt = optax.adam(r.encoder_learning_rate)
     K, P, N = r.num_bins, r.num_positive_bins, r.anchors_per_bin
-    use_kl = r.uses_kl and (max(r.block_betas()) if r.methods else r.kl_beta) > 0
+    # With retrain.methods the KL is computed (and logged) for every block, applied at its beta.
+    use_kl = r.uses_kl and (r.kl_beta > 0 or any(b > 0 for b in r.block_betas()))
 
     def normalize(sac_state, obs):
         return sac.normalize(sac_state.normalizer, obs)

@@ -14,7 +14,6 @@ import io
 import json
 import pathlib
 import re
-import shlex
 import shutil
 
 import jax
@@ -107,8 +106,10 @@ def check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
                           "(--resume DIR alone repeats the run's command)")
 
 
-# Options of one call, not of the run: a bare `--resume DIR` does not take them from the run.
-PER_CALL_OPTIONS = ("--run-dir", "--overwrite", "--time-limit", "--resume")
+# Options of one call or machine, not of the run: a bare `--resume DIR` does not take them
+# from the run.
+PER_CALL_OPTIONS = ("--run-dir", "--overwrite", "--time-limit", "--resume", "--compile-cache",
+                    "--coordinator", "--num-processes", "--process-id")
 _FLAG_OPTIONS = ("--overwrite",)  # the ones above that take no value
 
 
@@ -130,15 +131,15 @@ def resumed_argv(argv: list[str]) -> list[str]:
     except ValueError:
         return list(argv)
     saved = meta.get("argv")
-    if saved is None:  # runs from before config.json kept the argv: its command line
-        words = shlex.split(meta.get("command", ""))
+    if saved is None:  # runs from before config.json kept the argv: its words, joined by " "
+        words = str(meta.get("command", "")).split()
         saved = words[3:] if words[:3] == ["python", "-m", "srlar_jax.train"] else []
     kept, skip = [], False
     for a in saved:
         if skip:
             skip = False
             continue
-        name = a.split("=", 1)[0]
+        name = a.split("=", 1)[0].replace("_", "-")  # tyro takes --time_limit too
         if name in PER_CALL_OPTIONS:
             skip = "=" not in a and name not in _FLAG_OPTIONS
             continue

@@ -297,6 +297,7 @@ def test_a_beta_sweeps_blocks_are_methods_of_their_own_in_every_report(tmp_path)
     assert "| Ant | SRL-AR beta 0.1 | 2 | 1.50 ± 0.50 (n=2)" in text
     assert "| Ant | SRL-AR | not run |" in text  # no block at the default beta
     assert text.count(f"| Ant | SRL-AR beta 0.01 | {path} |") == 1  # the runs table
+    assert "srlar beta 0.01, srlar beta 0.1: blocks of a sweep" in text
     assert figure5.plot(groups, tmp_path / "sweep.png") == []
 
 

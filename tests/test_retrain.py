@@ -699,6 +699,7 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
     (("srlar", "sac"), {"kl_betas": (0.1,)}, "one beta per method"),
     (("srlar", "aux_only"), {"kl_betas": (0.1, 0.1)}, "aux_only has no KL of Eq. 3: give it 0"),
     (("srlar", "srlar"), {"kl_betas": (0.1, 0.1)}, "once per beta"),
+    (("srlar", "srlar"), {"kl_betas": (0.1, 0.1000001)}, "first 6 digits"),
     (("srlar", "kl_only"), {"kl_betas": (0.1, -1.0)}, "finite numbers >= 0"),
     ((), {"kl_betas": (0.1,)}, "retrain.kl_beta"),
 ])

@@ -285,15 +285,16 @@ def test_a_bare_resume_takes_the_runs_command_less_the_per_call_options(tmp_path
     run = tmp_path / "run"
     run.mkdir()
     first = ["--env", "hopper", "--run-dir", str(run), "--time-limit=540", "--overwrite",
-             "--retrain.methods", "srlar", "sac", "--time-limit", "60", "--num-seeds", "4"]
+             "--retrain.methods", "srlar", "sac", "--time_limit", "60", "--num-seeds", "4",
+             "--coordinator", "h:1", "--process-id", "0", "--compile-cache", "/c"]
     (run / "config.json").write_text(json.dumps({"argv": first}))
     kept = ["--env", "hopper", "--retrain.methods", "srlar", "sac", "--num-seeds", "4"]
     assert rundir.resumed_argv(["--resume", str(run)]) == kept + ["--resume", str(run)]
     given = ["--time-limit", "30", f"--resume={run}"]
     assert rundir.resumed_argv(given) == kept + given  # given after: they win
-    # Runs from before config.json kept the argv: the command line, split as a shell would.
+    # Runs from before config.json kept the argv: the words of their command line.
     (run / "config.json").write_text(json.dumps({"command": "python -m srlar_jax.train "
-                                                 "--env ant --run-dir 'a b' --num-seeds 2"}))
+                                                 "--env ant --run-dir runs/a --num-seeds 2"}))
     assert rundir.resumed_argv(["--resume", str(run)]) == ["--env", "ant", "--num-seeds", "2",
                                                            "--resume", str(run)]
     # No run there, or no --resume: unchanged (check_resume refuses the former by name).
