@@ -71,8 +71,9 @@ class RunOptions:
     policy/."""
     resume: Optional[str] = None
     """Continue the run in this directory from its last checkpoint, with the run's own command
-    (config.json) less --run-dir, --overwrite and --time-limit; flags given beside it come
-    after it and must leave the config as it was (the differing fields are named otherwise)."""
+    (config.json) less the options of one call or machine (--run-dir, --overwrite,
+    --time-limit, --compile-cache, the multi-host ones); flags given beside it come after it and
+    must leave the config as it was (the differing fields are named otherwise)."""
     coordinator: Optional[str] = None
     """Multi-host: the coordinator's host:port for `jax.distributed.initialize` (with
     --num-processes and --process-id); left out, a SLURM job of several tasks is detected."""
