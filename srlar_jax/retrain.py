@@ -102,9 +102,10 @@ class RetrainState:
     anchor_set: AnchorSet
     label_q_params: dict  # pi_pre's target critic, frozen: V(s') of the return labels
     pending: PendingEpisodes  # retrain.return_label "episode": the episodes being collected
-    # retrain.methods: this seed's (Eq. 2's reward on: 0 or 1, Eq. 3's beta)
-    # (`with_seed_methods`); None where every seed runs retrain.method.
-    weights: jax.Array | None = None
+    # retrain.methods: this seed's switches, (Eq. 2's reward on: 0 or 1, Eq. 3's beta), set
+    # from the config at start and on resume (`with_seed_methods`); None where every seed
+    # runs retrain.method. (Checkpoints before the per-seed beta hold 0 or 1 as the second.)
+    switches: jax.Array | None = None
 
 
 class Retrainer(NamedTuple):
@@ -258,10 +259,10 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                                                       jnp.zeros((1, r.embed_dim)))}
         rng = abstraction.ReturnRange.init().update(anchors.return_to_go)
         # sac_state holds all of pi_pre's networks here, its critic included.
-        weights = jnp.ones(2) if r.methods else None  # set per seed by `with_seed_methods`
+        switches = jnp.ones(2) if r.methods else None  # set per seed by `with_seed_methods`
         return RetrainState(params, opt.init(params), rng, anchors, sac_state.target_q_params,
                             PendingEpisodes.empty(config.num_envs, config.episode_length),
-                            weights)
+                            switches)
 
     def observe_returns(rstate: RetrainState, trs: Transition) -> RetrainState:
         if r.return_range == "anchor_set":  # fixed at the anchor set's range by init
@@ -360,8 +361,8 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 r_aux, anchors = aux_of(sac_state, rstate, params, batch, pool, phi=phi,
                                         key=k_anchor)
             applies = (batch.ood > 0) if r.aux_reward_where == "ood" else jnp.ones(b, bool)
-            if rstate.weights is not None:  # this seed's method (retrain.methods)
-                applies = applies & (rstate.weights[0] > 0)
+            if rstate.switches is not None:  # this seed's method (retrain.methods)
+                applies = applies & (rstate.switches[0] > 0)
             batch = batch.replace(reward=batch.reward + applies * r_aux)
             metrics = {
                 "retrain/aux_reward": jnp.mean(r_aux),
@@ -386,7 +387,7 @@ def make_retrainer(config: Config, train_env: envs.RecoveryEnv, sac: SAC,
                 aset = rstate.anchor_set
                 kl_states = aset.obs[jax.random.randint(k_kl, (batch.obs.shape[0],), 0,
                                                         aset.obs.shape[0])]
-            beta = r.kl_beta if rstate.weights is None else rstate.weights[1]  # a seed's own
+            beta = r.kl_beta if rstate.switches is None else rstate.switches[1]  # a seed's own
             term = kl_term(sac, beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor,
                            kl_states)
         with jax.named_scope("sac_update"):

@@ -190,6 +190,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], abstract)
+        rs = train_lib.with_seed_methods(cfg, rs)  # the config's, whatever code saved them
         old_shards = rundir.saved_data_shards(run_dir)
         if old_shards != cfg.data_shards:
             rs = rs.replace(buffer=rundir.reshard_seeds(rs.buffer, cfg.buffer_size, old_shards,

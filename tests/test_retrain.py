@@ -603,7 +603,7 @@ def _methods_step_inputs(seed):
     r = cfg.retrain
     kl = retrain.kl_term(sac, r.kl_beta, r.kl_where, r.kl_start_update, r.kl_log_std_floor)
     retrainer = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
-    assert retrainer.init(state, jax.random.PRNGKey(2)).weights.tolist() == [1.0, 1.0]
+    assert retrainer.init(state, jax.random.PRNGKey(2)).switches.tolist() == [1.0, 1.0]
     # pi_pre apart from the policy, so that the KL and its gradient are not 0.
     state = state.replace(reference_policy_params=sac.init(jax.random.PRNGKey(99)).policy_params)
     return retrainer, sac, kl, state, rstate, batch, ood
@@ -630,7 +630,7 @@ def test_a_seeds_method_switches_its_aux_reward_and_kl():
     blocks = [(m, 0.1 if methods.get(m).kl else 0.0) for m in methods.SRLAR_PROGRAM]
     for method, beta in blocks + [("srlar", 0.01)]:
         aux_on = float(methods.get(method).aux_reward)
-        got, _, m = step(state, rstate.replace(weights=jnp.asarray([aux_on, beta])), batch, key)
+        got, _, m = step(state, rstate.replace(switches=jnp.asarray([aux_on, beta])), batch, key)
         seen = batch.replace(reward=batch.reward + aux_on * ood * r_aux)
         want, _ = sac_steps[beta](state, seen, k_sac)
         for a, b in zip(jax.tree.leaves((got.policy_params, got.q_params, got.log_alpha)),
@@ -651,9 +651,9 @@ def test_srlars_switches_on_leave_its_step_as_it_is_without_methods():
     cfg, env, _ = _srlar_parts()
     alone = retrain.make_retrainer(cfg, env, sac, rstate.anchor_set)
     key = jax.random.PRNGKey(8)
-    got = retrainer.update(state, rstate.replace(weights=jnp.asarray([1.0, cfg.retrain.kl_beta])),
+    got = retrainer.update(state, rstate.replace(switches=jnp.asarray([1.0, cfg.retrain.kl_beta])),
                            batch, key)
-    want = alone.update(state, rstate.replace(weights=None), batch, key)
+    want = alone.update(state, rstate.replace(switches=None), batch, key)
     for a, b in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(want[:2])):
         np.testing.assert_array_equal(a, b)
 
@@ -675,15 +675,22 @@ def test_methods_run_in_blocks_of_seeds_with_the_same_keys():
                                 jax.random.uniform(k[1], (16, env.action_size)), jnp.arange(16.0))
     trainer = train.make_trainer(cfg, {**_pi_pre(cfg), "anchor_set": anchors})
     start = train.compiled_seed_functions(trainer)[0]
-    weights = start(train.seed_keys(cfg)).retrain.weights
+    switches = start(train.seed_keys(cfg)).retrain.switches
     b = cfg.retrain.kl_beta
-    np.testing.assert_allclose(weights, [[1, b], [1, b], [0, 0], [0, 0], [0, b], [0, b]])
+    np.testing.assert_allclose(switches, [[1, b], [1, b], [0, 0], [0, 0], [0, b], [0, b]])
     swept = dataclasses.replace(cfg, retrain=dataclasses.replace(
         cfg.retrain, methods=("srlar", "srlar", "sac"), kl_betas=(0.1, 0.01, 0.0)))
     assert swept.retrain.seed_labels(6) == ("srlar beta 0.1",) * 2 + ("srlar beta 0.01",) * 2 + (
         "sac",) * 2
     np.testing.assert_allclose(train.with_seed_methods(swept, start(train.seed_keys(cfg)))
-                               .retrain.weights, [[1, .1], [1, .1], [1, .01], [1, .01], [0, 0], [0, 0]])
+                               .retrain.switches, [[1, .1], [1, .1], [1, .01], [1, .01], [0, 0], [0, 0]])
+    # A checkpoint from before the per-seed beta holds (aux on, KL on) as 0 or 1: a resume
+    # sets the config's betas again (runner.run applies with_seed_methods to what it restores).
+    old = start(train.seed_keys(cfg))
+    old = old.replace(retrain=old.retrain.replace(switches=jnp.asarray([[1.0, 1.0]] * 2 + [[0.0, 0.0]] * 2
+                                                                       + [[0.0, 1.0]] * 2)))
+    np.testing.assert_allclose(train.with_seed_methods(cfg, old).retrain.switches,
+                               [[1, b], [1, b], [0, 0], [0, 0], [0, b], [0, b]])
     with pytest.raises(ValueError, match="retrain.methods"):
         train.make_train(cfg, _pi_pre(cfg))
     with pytest.raises(ValueError, match="retrain.methods"):

@@ -598,15 +598,15 @@ def seed_layout(trainer: Trainer):
 
 def with_seed_methods(config: Config, run_state: RunState) -> RunState:
     """A seeds-batched RunState with each seed's (Eq. 2 on, Eq. 3's beta) of retrain.methods
-    set (`RetrainState.weights`); unchanged without retrain.methods."""
+    set (`RetrainState.switches`), at start and on resume; unchanged without retrain.methods."""
     r = config.retrain
     if not r.methods:
         return run_state
     block = config.num_seeds // len(r.methods)
-    weights = jnp.asarray([(float(methods.get(m).aux_reward), beta)
-                           for m, beta in zip(r.methods, r.block_betas())
-                           for _ in range(block)], jnp.float32)
-    return run_state.replace(retrain=run_state.retrain.replace(weights=weights))
+    switches = jnp.asarray([(float(methods.get(m).aux_reward), beta)
+                            for m, beta in zip(r.methods, r.block_betas())
+                            for _ in range(block)], jnp.float32)
+    return run_state.replace(retrain=run_state.retrain.replace(switches=switches))
 
 
 def _jit_over_seeds(trainer: Trainer, fn, in_shardings, out_shardings, donate=(), in_axes=0,
