@@ -169,12 +169,17 @@ class RetrainConfig:
     def uses_kl(self) -> bool:
         return methods.get(self.method).kl
 
+    def _per_seed(self, per_block, num_seeds: int, alone) -> tuple:
+        """`per_block` (one value per block of `methods`) spread over the seeds of each block,
+        or `alone` for every seed without `methods`."""
+        if not self.methods:
+            return (alone,) * num_seeds
+        block = num_seeds // len(self.methods)
+        return tuple(v for v in per_block for _ in range(block))
+
     def seed_methods(self, num_seeds: int) -> tuple[str, ...]:
         """Each seed's method: `methods` in blocks, or `method` for all."""
-        if not self.methods:
-            return (self.method,) * num_seeds
-        block = num_seeds // len(self.methods)
-        return tuple(m for m in self.methods for _ in range(block))
+        return self._per_seed(self.methods, num_seeds, self.method)
 
     def block_betas(self) -> tuple[float, ...]:
         """Eq. 3's beta of each block of `methods`: kl_betas, or kl_beta where the method has
@@ -182,14 +187,15 @@ class RetrainConfig:
         return self.kl_betas or tuple(self.kl_beta if methods.get(m).kl else 0.0
                                       for m in self.methods)
 
+    def seed_betas(self, num_seeds: int) -> tuple[float, ...]:
+        """Each seed's Eq. 3 beta: its block's (`block_betas`), or kl_beta for all."""
+        return self._per_seed(self.block_betas(), num_seeds, self.kl_beta)
+
     def seed_labels(self, num_seeds: int) -> tuple[str, ...]:
         """Each seed's block label (`methods.block_labels`; metrics.csv's "method" column), or
         `method` for all."""
-        if not self.methods:
-            return (self.method,) * num_seeds
-        block = num_seeds // len(self.methods)
-        return tuple(label for label in methods.block_labels(self.methods, self.block_betas())
-                     for _ in range(block))
+        return self._per_seed(methods.block_labels(self.methods, self.block_betas()),
+                              num_seeds, self.method)
 
 
 @dataclasses.dataclass(frozen=True)

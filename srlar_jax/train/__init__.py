@@ -599,13 +599,11 @@ def seed_layout(trainer: Trainer):
 def with_seed_methods(config: Config, run_state: RunState) -> RunState:
     """A seeds-batched RunState with each seed's (Eq. 2 on, Eq. 3's beta) of retrain.methods
     set (`RetrainState.switches`), at start and on resume; unchanged without retrain.methods."""
-    r = config.retrain
+    r, n = config.retrain, config.num_seeds
     if not r.methods:
         return run_state
-    block = config.num_seeds // len(r.methods)
-    switches = jnp.asarray([(float(methods.get(m).aux_reward), beta)
-                            for m, beta in zip(r.methods, r.block_betas())
-                            for _ in range(block)], jnp.float32)
+    switches = jnp.asarray([(float(methods.get(m).aux_reward), beta) for m, beta in
+                            zip(r.seed_methods(n), r.seed_betas(n))], jnp.float32)
     return run_state.replace(retrain=run_state.retrain.replace(switches=switches))
 
 
