@@ -5,8 +5,9 @@ full Config, "git_revision", "device_kind", ...}), `metrics.csv` (one row per ch
 and, once the program ended, `summary.json`. Runs are grouped by (task, retraining method);
 a group may span several directories, and every (directory, seed index) is one seed.
 Only numpy, the standard library and srlar_jax.methods (plain Python) are used, no JAX: the
-reports run wherever the package is installed (`pip install -e .`) or on PYTHONPATH. The blocks of a run that sweeps Eq. 3's beta (retrain.kl_betas) are methods of their
-own here, labelled "srlar beta 0.01" (`srlar_jax.methods.block_labels`).
+reports run wherever the package is installed (`pip install -e .`) or on PYTHONPATH. The
+blocks of a run that sweeps Eq. 3's beta (retrain.kl_betas) are methods of their own here,
+labelled "srlar beta 0.01" (`srlar_jax.methods.block_labels`).
 """
 
 from __future__ import annotations
