@@ -31,13 +31,18 @@ METHOD_LABELS = {"srlar": "SRL-AR", "sero": "SeRO", "sac": "SAC",
 
 def method_label(name: str) -> str:
     """A method's (or a beta sweep's block's) name in the tables: "SRL-AR", "SRL-AR beta 0.01"."""
-    base, _, beta = name.partition(" beta ")
+    base, beta = method_table.label_parts(name)
     return METHOD_LABELS.get(base, base) + (f" beta {beta}" if beta else "")
+
+
+def is_sweep_block(name: str) -> bool:
+    """Whether `name` is a block of a sweep of Eq. 3's beta ("srlar beta 0.01")."""
+    return bool(method_table.label_parts(name)[1])
 
 
 def method_order(name: str) -> tuple[int, str]:
     """Sort key: the paper's method order (METHODS), a sweep's blocks after their method's."""
-    base = name.partition(" beta ")[0]
+    base = method_table.label_parts(name)[0]
     return (METHODS.index(base) if base in METHODS else len(METHODS), name)
 
 
@@ -103,7 +108,7 @@ class Run:
         if not methods or self.of_method:
             return [self]
         block = self.config["num_seeds"] // len(methods)
-        labels = method_table.block_labels(methods, r.get("kl_betas") or [0] * len(methods))
+        labels = method_table.block_labels(methods, r.get("kl_betas"))
         return [dataclasses.replace(self, of_method=m, program_seeds=len(self.seeds), seeds=tuple(
             s for s in self.seeds if s.index // block == j)) for j, m in enumerate(labels)]
 

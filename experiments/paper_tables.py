@@ -185,7 +185,7 @@ def render(groups: dict[tuple[str, str], Group], skipped: list[res.Run]) -> str:
         throughput, "",
         *runs_table(groups),
     ]
-    sweeps = sorted({g.method for g in groups.values() if " beta " in g.method},
+    sweeps = sorted({g.method for g in groups.values() if res.is_sweep_block(g.method)},
                     key=res.method_order)
     notes = [f"- {', '.join(sweeps)}: blocks of a sweep of Eq. 3's beta (retrain.kl_betas), in "
              "the scale-free table only"] if sweeps else []

@@ -53,11 +53,22 @@ class Plugin(NamedTuple):
 PLAIN = Plugin(init=lambda: None, store=lambda state, sac_state, trs, key, prefill: (state, trs))
 
 
-def block_labels(names, betas) -> tuple[str, ...]:
+_BETA = " beta "  # between a method and its beta in a block label
+
+
+def block_labels(names, betas=None) -> tuple[str, ...]:
     """The label of each block of a retrain.methods run: its method's name, with " beta B" (its
-    Eq. 3 beta) where the run holds that method more than once."""
+    Eq. 3 beta, of `betas`: retrain.kl_betas, which a method given twice needs) where the run
+    holds that method more than once."""
     names = list(names)
-    return tuple(f"{m} beta {b:g}" if names.count(m) > 1 else m for m, b in zip(names, betas))
+    betas = betas or [None] * len(names)
+    return tuple(f"{m}{_BETA}{b:g}" if names.count(m) > 1 else m for m, b in zip(names, betas))
+
+
+def label_parts(label: str) -> tuple[str, str]:
+    """(method, its beta as the label writes it, or "") of a block label."""
+    method, _, beta = label.partition(_BETA)
+    return method, beta
 
 
 def get(name: str) -> Method:

@@ -182,7 +182,7 @@ def _run_title(run_dir: pathlib.Path) -> tuple[str, str | None]:
     method = retrain.get("method") if phase == "recover" else None
     parts = [str(cfg.get("env", "?")), f"phase {phase}"]
     if methods and isinstance(cfg.get("num_seeds"), int):
-        labels = method_table.block_labels(methods, retrain.get("kl_betas") or [0] * len(methods))
+        labels = method_table.block_labels(methods, retrain.get("kl_betas"))
         parts += [f"methods {', '.join(labels)}", f"{cfg['num_seeds'] // len(methods)} seed(s) each"]
     else:
         parts += ([f"method {method}"] if method else []) + [f"{cfg.get('num_seeds', '?')} seed(s)"]

@@ -24,6 +24,9 @@ def test_a_block_label_names_the_beta_only_where_a_method_comes_twice():
     assert methods.block_labels(["srlar", "srlar", "sac"], [0.1, 0.01, 0.0]) == (
         "srlar beta 0.1", "srlar beta 0.01", "sac")
     assert methods.block_labels(["srlar", "kl_only"], [0.1, 0.1]) == ("srlar", "kl_only")
+    assert methods.block_labels(["srlar", "kl_only"]) == ("srlar", "kl_only")  # no kl_betas
+    assert methods.label_parts("srlar beta 0.01") == ("srlar", "0.01")
+    assert methods.label_parts("sac") == ("sac", "")
 
 
 def test_the_config_offers_exactly_the_tables_methods():

@@ -61,7 +61,7 @@ def probe(run_dir: pathlib.Path) -> list[dict]:
         by_height = [float(kl[(z >= lo) & (z <= hi)].mean()) for lo, hi in zip(bins[:-1], bins[1:])]
         out.append({
             "run": str(run_dir), "seed": s, "method": labels[s],
-            "env_steps": int(np.asarray(rs.env_steps)[s]) if hasattr(rs, "env_steps") else None,
+            "env_steps": int(np.asarray(rs.env_steps)[s]),
             "in_distribution_rows": int(len(obs)), "buffer_rows": n,
             "kl_mean": float(kl.mean()), "kl_median": float(np.median(kl)),
             "kl_p90": float(np.quantile(kl, 0.9)),
