@@ -57,7 +57,9 @@ def episode_ends(run_dir: str, episodes: int, seed: int = 0) -> list[dict]:
             "seed": index,
             "eval_return": float(np.mean(np.sum(np.asarray(traj.reward) * alive, 0))),
             "length": float(lengths.mean()),
-            "steps_to_return": float(np.mean(np.argmax(np.asarray(traj.returned) > 0, 0))),
+            "steps_to_return": float(np.mean([np.argmax(returned[:, n] > 0)
+                                              for n in range(episodes) if returned[:, n].any()]
+                                             or [np.nan])),
             "steps_after_return": float(steps_after.mean()),
             "after_return_per_step": {"task_reward": mean_after(tr), "velocity": mean_after(velocity),
                                       "control_cost": mean_after(ctrl)},
