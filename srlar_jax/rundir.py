@@ -110,14 +110,29 @@ def check_resume(run_dir: pathlib.Path, cfg: Config) -> None:
 # from the run.
 PER_CALL_OPTIONS = ("--run-dir", "--overwrite", "--time-limit", "--resume", "--compile-cache",
                     "--coordinator", "--num-processes", "--process-id")
-_FLAG_OPTIONS = ("--overwrite",)  # the ones above that take no value
+
+
+def _option_groups(argv: list[str]) -> list[list[str]]:
+    """`argv` cut before each `--option`: [option, its values...] (words before any option: a
+    group of their own)."""
+    groups: list[list[str]] = []
+    for a in argv:
+        if a.startswith("--") or not groups:
+            groups.append([a])
+        else:
+            groups[-1].append(a)
+    return groups
+
+
+def _option_name(word: str) -> str:
+    return word.split("=", 1)[0].replace("_", "-")  # tyro takes --time_limit too
 
 
 def resumed_argv(argv: list[str]) -> list[str]:
     """`argv` with the run's own arguments before it where it holds `--resume DIR` and DIR has
-    a config.json: the command that started the run less PER_CALL_OPTIONS, so that a bare
-    `--resume DIR` continues the run and a flag given now wins (a config flag that differs is
-    still refused by `check_resume`). Unchanged otherwise."""
+    a config.json: the command that started the run less PER_CALL_OPTIONS and less the options
+    `argv` gives again, so that a bare `--resume DIR` continues the run and a flag given now
+    wins (a config flag that differs is still refused by `check_resume`). Unchanged otherwise."""
     run_dir = None
     for i, a in enumerate(argv):
         if a == "--resume" and i + 1 < len(argv):
@@ -134,16 +149,9 @@ def resumed_argv(argv: list[str]) -> list[str]:
     if saved is None:  # runs from before config.json kept the argv: its words, joined by " "
         words = str(meta.get("command", "")).split()
         saved = words[3:] if words[:3] == ["python", "-m", "srlar_jax.train"] else []
-    kept, skip = [], False
-    for a in saved:
-        if skip:
-            skip = False
-            continue
-        name = a.split("=", 1)[0].replace("_", "-")  # tyro takes --time_limit too
-        if name in PER_CALL_OPTIONS:
-            skip = "=" not in a and name not in _FLAG_OPTIONS
-            continue
-        kept.append(a)
+    given = {_option_name(a) for a in argv if a.startswith("--")}
+    kept = [a for group in _option_groups(list(saved))
+            if _option_name(group[0]) not in PER_CALL_OPTIONS + tuple(given) for a in group]
     return kept + list(argv)
 
 

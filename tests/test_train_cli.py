@@ -292,6 +292,11 @@ def test_a_bare_resume_takes_the_runs_command_less_the_per_call_options(tmp_path
     assert rundir.resumed_argv(["--resume", str(run)]) == kept + ["--resume", str(run)]
     given = ["--time-limit", "30", f"--resume={run}"]
     assert rundir.resumed_argv(given) == kept + given  # given after: they win
+    # An option given again replaces the run's, all its values with it: a resume that repeats
+    # the whole command (experiments/paper_phase.sh) records it once.
+    given = ["--retrain.methods", "srlar", "--num_seeds=4", "--resume", str(run)]
+    assert rundir.resumed_argv(given) == ["--env", "hopper"] + given
+    assert rundir.resumed_argv(kept + ["--resume", str(run)]) == kept + ["--resume", str(run)]
     # Runs from before config.json kept the argv: the words of their command line.
     (run / "config.json").write_text(json.dumps({"command": "python -m srlar_jax.train "
                                                  "--env ant --run-dir runs/a --num-seeds 2"}))
