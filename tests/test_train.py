@@ -1,6 +1,7 @@
 """The trainer: determinism, seeds as a vmap, no recompiles, presets (the CLI: test_train_cli.py)."""
 
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -94,6 +95,26 @@ def test_chunk_in_two_programs_equals_the_chunk(runs):
     jax.tree.map(close, rs_p.sac.policy_params, rs_v.sac.policy_params)
     for k in m_v:
         np.testing.assert_allclose(m_p[k], m_v[k], rtol=1e-3, atol=1e-3, err_msg=k)
+
+
+@pytest.mark.parametrize("episode_length", [40, 16])
+def test_riding_evaluation_equals_the_evaluation_and_leaves_training_unchanged(episode_length):
+    # 40: the chunk's 24 env steps per env leave 16 for the evaluation to finish alone; 16:
+    # the chunk outlasts an episode and the steps after it are not counted.
+    cfg = dataclasses.replace(TINY, num_seeds=1, episode_length=episode_length)
+    trainer = train.make_trainer(cfg)
+    rs = jax.jit(trainer.init)(jax.random.PRNGKey(3))
+    rs = jax.jit(trainer.run_chunk)(rs)[0]  # a policy that has trained a chunk
+    plain, plain_metrics, _ = jax.jit(trainer.train_chunk)(rs)
+    alone = jax.jit(trainer.evaluate_chunk)(rs.sac, train.riding_key(rs))
+    riding, riding_metrics, evaluation = jax.jit(trainer.train_chunk_riding)(rs)
+    equal = functools.partial(jax.tree.map, np.testing.assert_array_equal)
+    equal(jax.device_get(riding), jax.device_get(plain))
+    equal(jax.device_get(riding_metrics), jax.device_get(plain_metrics))
+    # The same episodes; the sums may round apart in the last bit (other fusions).
+    jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6),
+                 jax.device_get(evaluation), jax.device_get(alone))
+    assert 0 < float(alone["eval/episode_length"]) <= episode_length
 
 
 def test_prefill_in_the_chunk_program_equals_init(runs):

@@ -109,6 +109,9 @@ class Trainer(NamedTuple):
     # init without its prefill (no physics): the CLI's start, the prefill then run by the
     # chunk's own program (`train_chunk(rs, prefill=True)`).
     start: Callable[[jax.Array], RunState] | None = None
+    # train_chunk with the incoming policy's evaluation stepped beside its envs:
+    # (RunState) -> (RunState, training metrics, evaluation metrics of the incoming policy).
+    train_chunk_riding: Callable[[RunState], tuple[RunState, dict, dict]] | None = None
 
 
 def _all_finite(tree) -> jax.Array:
@@ -116,50 +119,68 @@ def _all_finite(tree) -> jax.Array:
                    ).astype(jnp.float32)
 
 
-def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
-                    shard_data: Callable = lambda tree: tree) -> tuple[Callable, Callable]:
-    """The chunk's evaluation: `num_eval_envs` deterministic episodes of `episode_length` steps
-    from fresh resets. Returns (`evaluate(sac_state, key) -> metrics`, `skipped() -> the
-    same metrics, all zero`: a chunk without an evaluation)."""
+class EvaluationParts(NamedTuple):
+    """The chunk's evaluation in pieces, for an evaluation that rides along the next chunk's
+    training (`Trainer.train_chunk_riding`): `reset(key) -> (env states, sums)`, `init(env
+    states) -> sums`, `action_keys(key)` (one per step), `actor(sac_state) -> act(obs, k)`,
+    `fold(sums, action, next state) -> (sums, None)`, `summary(sums) -> metrics`;
+    `envs.rollout` of these is `evaluate`."""
+
+    reset: Callable
+    init: Callable
+    action_keys: Callable
+    actor: Callable
+    fold: Callable
+    summary: Callable
+
+
+def make_evaluation_parts(config: Config, env: envs.RecoveryEnv, sac: SAC,
+                          shard_data: Callable = lambda tree: tree
+                          ) -> tuple[EvaluationParts, Callable]:
+    """`EvaluationParts` of `num_eval_envs` deterministic episodes of `episode_length` steps
+    from fresh resets, and `skipped() -> the metrics, all zero` (a chunk without an
+    evaluation). The keys are `envs.rollout`'s."""
     n = config.num_eval_envs
 
-    def evaluate(sac_state: SACState, key) -> dict:
-        """Deterministic-policy episodes from fresh resets (`envs.rollout`, as
-        `evaluate.make_rollout` runs them); recovery figures included."""
+    def actor(sac_state: SACState):
         def act(obs, k):
             # The key only draws a dropout actor's masks (SeRO evaluates with dropout on).
             return sac.policy(sac_state.policy_params, sac_state.normalizer, obs, k,
                               deterministic=True)
+        return act
 
-        def fold(acc, action, nstate):
-            alive = acc["alive"]
-            now_returned = nstate.info["returned"] > 0
-            first_return = alive & now_returned & ~acc["returned"]
-            acc = dict(
-                alive=alive & (nstate.done == 0),
-                ret=acc["ret"] + alive * nstate.reward,
-                true_ret=acc["true_ret"] + alive * nstate.metrics["true_reward"],
-                length=acc["length"] + alive,
-                vel=acc["vel"] + alive * nstate.metrics["forward_velocity"],
-                returned=acc["returned"] | (alive & now_returned),
-                steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
-            )
-            return acc, None
+    def fold(acc, action, nstate):
+        alive = acc["alive"]
+        now_returned = nstate.info["returned"] > 0
+        first_return = alive & now_returned & ~acc["returned"]
+        acc = dict(
+            alive=alive & (nstate.done == 0),
+            ret=acc["ret"] + alive * nstate.reward,
+            true_ret=acc["true_ret"] + alive * nstate.metrics["true_reward"],
+            length=acc["length"] + alive,
+            vel=acc["vel"] + alive * nstate.metrics["forward_velocity"],
+            returned=acc["returned"] | (alive & now_returned),
+            steps_to_return=jnp.where(first_return, acc["length"] + 1, acc["steps_to_return"]),
+        )
+        return acc, None
 
-        def init(state):
-            return evaluation_sums(jnp.ones(n, bool), state.info["returned"] > 0)
-
-        _, acc, _ = envs.rollout(env, act, key, n, config.episode_length, fold, init, shard_data)
-        return evaluation_summary(acc)
-
-    def evaluation_sums(alive, returned) -> dict:
-        """`evaluate`'s per-episode sums before its first step (all zero but these two)."""
+    def sums(alive, returned) -> dict:
+        """The per-episode sums before the first step (all zero but these two)."""
         zero = jnp.zeros(n)
         return dict(alive=alive, ret=zero, true_ret=zero, length=zero, vel=zero,
                     returned=returned, steps_to_return=zero)
 
-    def evaluation_summary(acc: dict) -> dict:
-        """`evaluate`'s metrics from its per-episode sums."""
+    def init(state):
+        return sums(jnp.ones(n, bool), state.info["returned"] > 0)
+
+    def reset(key):
+        state = shard_data(jax.vmap(env.reset)(jax.random.split(key, n)))
+        return state, init(state)
+
+    def action_keys(key):
+        return jax.random.split(jax.random.fold_in(key, 1), config.episode_length)
+
+    def summary(acc: dict) -> dict:
         returned = acc["returned"].astype(jnp.float32)
         return {
             "eval/return": jnp.mean(acc["ret"]),
@@ -174,7 +195,24 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
 
     def skipped() -> dict:
         no = jnp.zeros(n, bool)
-        return evaluation_summary(evaluation_sums(no, no))
+        return summary(sums(no, no))
+
+    return EvaluationParts(reset, init, action_keys, actor, fold, summary), skipped
+
+
+def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
+                    shard_data: Callable = lambda tree: tree) -> tuple[Callable, Callable]:
+    """The chunk's evaluation: `num_eval_envs` deterministic episodes of `episode_length` steps
+    from fresh resets. Returns (`evaluate(sac_state, key) -> metrics`, `skipped() -> the
+    same metrics, all zero`: a chunk without an evaluation)."""
+    parts, skipped = make_evaluation_parts(config, env, sac, shard_data)
+
+    def evaluate(sac_state: SACState, key) -> dict:
+        """Deterministic-policy episodes from fresh resets (`envs.rollout`, as
+        `evaluate.make_rollout` runs them); recovery figures included."""
+        _, acc, _ = envs.rollout(env, parts.actor(sac_state), key, config.num_eval_envs,
+                                 config.episode_length, parts.fold, parts.init, shard_data)
+        return parts.summary(acc)
 
     return evaluate, skipped
 
@@ -187,10 +225,18 @@ def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
     n_envs, repeat = config.num_envs, config.prefill_action_repeat
     v_step = jax.vmap(env.step)
 
-    def env_step(env_state: State, episodes: EpisodeStats, start: State, action):
+    def env_step(env_state: State, episodes: EpisodeStats, start: State, action, extra=None):
         """Steps all envs, records transitions with the true next obs, resets finished envs to
-        their start state and returns the finished episodes' sums."""
-        nstate = v_step(env_state, action)
+        their start state and returns the finished episodes' sums. `extra`: (states, actions)
+        of more envs of the same env stepped in the same physics call (an evaluation riding
+        along), returned stepped as the last output (None without)."""
+        if extra is None:
+            nstate, nextra = v_step(env_state, action), None
+        else:
+            both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), (env_state, action), extra)
+            stepped = v_step(*both)
+            nstate = jax.tree.map(lambda x: x[:n_envs], stepped)
+            nextra = shard_data(jax.tree.map(lambda x: x[n_envs:], stepped))
         tr = envs.transition(env_state, action, nstate)
         ep = EpisodeStats(episodes.ret + nstate.reward,
                           episodes.true_ret + nstate.metrics["true_reward"], episodes.length + 1)
@@ -198,30 +244,42 @@ def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
         finished = finished_sums(ep, done, nstate.info["returned"])
         nstate = shard_data(envs.reset_where_done(done, start, nstate))
         ep = jax.tree.map(lambda x: jnp.where(done, 0.0, x), ep)
-        return nstate, ep, tr, finished
+        return nstate, ep, tr, finished, nextra
 
-    def collect(sac_state, env_state, episodes, start, key, random_actions, held=None):
+    def collect(sac_state, env_state, episodes, start, key, random_actions, held=None,
+                ride=None):
         """`unroll_length` steps of every env, by the policy or, where the bool scalar
         `random_actions` (the chunk's `prefill` flag) is set, uniform random actions (each held
         for `prefill_action_repeat` steps of its episode; `held` carries the actions being
         held from one call to the next). Both kinds of action are computed and one selected,
-        so one compiled program serves both. Returns the last actions too."""
+        so one compiled program serves both. Returns the last actions too.
+        `ride`: ((act, fold), carry) of an evaluation stepped with the envs, `act(obs, t)`
+        and `fold(carry, action, next states, t) -> carry` on carry (states, sums, step t);
+        its carry comes back after the actions (None without)."""
         def one(carry, k):
-            env_state, episodes, held = carry
+            env_state, episodes, held, ride_carry = carry
             rand = jax.random.uniform(k, (n_envs, env.action_size), minval=-1, maxval=1)
             if repeat > 1:
                 fresh = (env_state.info["steps"] % repeat) == 0
                 rand = jnp.where(fresh[:, None], rand, held)
             action = sac.policy(sac_state.policy_params, sac_state.normalizer, env_state.obs, k)
             action = jnp.where(random_actions, rand, action)
-            env_state, episodes, tr, fin = env_step(env_state, episodes, start, action)
-            return (env_state, episodes, action), (tr, fin)
+            extra = None
+            if ride is not None:
+                ev_state, _, t = ride_carry
+                extra = (ev_state, ride[0][0](ev_state.obs, t))
+            env_state, episodes, tr, fin, nextra = env_step(env_state, episodes, start, action,
+                                                            extra)
+            if ride is not None:
+                ride_carry = ride[0][1](ride_carry, extra[1], nextra, ride_carry[2])
+            return (env_state, episodes, action, ride_carry), (tr, fin)
 
         keys = jax.random.split(key, config.unroll_length)
         held = jnp.zeros((n_envs, env.action_size)) if held is None else held
-        (env_state, episodes, held), (trs, fins) = jax.lax.scan(
-            one, (env_state, episodes, held), keys)
-        return env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held
+        (env_state, episodes, held, ride_carry), (trs, fins) = jax.lax.scan(
+            one, (env_state, episodes, held, None if ride is None else ride[1]), keys)
+        out = (env_state, episodes, trs, jax.tree.map(jnp.sum, fins), held)
+        return out if ride is None else out + (ride_carry,)
 
     return collect
 
@@ -351,6 +409,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     n_envs = config.num_envs
     v_reset = jax.vmap(env.reset)
     evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
+    evaluation, _ = make_evaluation_parts(config, env, sac, shard_data)
+    v_step = jax.vmap(env.step)
     collect = make_collector(config, env, sac, shard_data)
     store = make_store(config, buffer, retrainer, plugin, shard_data)
 
@@ -397,18 +457,21 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
 
     n_pre, ipc = config.prefill_iterations, config.iterations_per_chunk
 
-    def iteration(carry, prefill, no_updates):
+    def iteration(carry, prefill, no_updates, ride_fns=None):
         """One iteration; where the bool scalar `prefill` is set its actions are random and it
         takes no gradient step (the replay prefill), reporting `no_updates` (zeros of the
         update's metrics) instead. `carry`: (RunState, restart
-        states, held prefill actions, sums of the update's and the finished episodes' metrics)."""
-        rs, start, held, sums = carry
+        states, held prefill actions, sums of the update's and the finished episodes' metrics,
+        the riding evaluation's carry or None); `ride_fns`: that evaluation's (act, fold)."""
+        rs, start, held, sums, ride_carry = carry
         key, k_col, k_sample, k_upd, k_store = jax.random.split(rs.key, 5)
         # The scopes name the stages in a profile's kernels (experiments/benchmarks/trace_chunk.py).
         with jax.named_scope("collect"):
-            env_state, episodes, trs, fin, held = collect(
+            env_state, episodes, trs, fin, held, *ride_out = collect(
                 rs.sac, rs.env_state, episodes=rs.episodes, start=start, key=k_col,
-                random_actions=prefill, held=held)
+                random_actions=prefill, held=held,
+                ride=None if ride_fns is None else (ride_fns, ride_carry))
+            ride_carry = ride_out[0] if ride_out else None
         with jax.named_scope("store"):
             sac_state, rstate, sstate, buf = store(rs.sac, rs.retrain, rs.sero, rs.buffer, trs,
                                                    k_store, prefill=prefill)
@@ -424,16 +487,48 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         rs = RunState(sac_state, buf, env_state, episodes,
                       rs.env_steps + config.steps_per_iteration, key, rstate, sstate)
         sums = jax.tree.map(lambda a, b: a + b.astype(a.dtype), sums, (step_metrics, fin))
-        return rs, start, held, sums
+        return rs, start, held, sums, ride_carry
 
-    def chunk_loop(rs: RunState, prefill=False):
+    def riding_evaluation(sac_state: SACState, key):
+        """(act, fold), their first carry and the steps left after `steps_done` of an
+        evaluation of `sac_state` with `key` stepped beside the training envs: the same
+        episodes as `evaluate(sac_state, key)`."""
+        act, keys = evaluation.actor(sac_state), evaluation.action_keys(key)
+        length = config.episode_length
+
+        def ride_act(obs, t):
+            return act(obs, keys[jnp.minimum(t, length - 1)])
+
+        def ride_fold(carry, action, nstate, t):
+            state, acc, _ = carry
+            acc = jax.tree.map(lambda new, old: jnp.where(t < length, new, old),
+                               evaluation.fold(acc, action, nstate)[0], acc)
+            return nstate, acc, t + 1
+
+        def finish(carry):
+            """The steps the chunk's iterations left, the evaluation's envs stepped alone."""
+            def one(t, c):
+                state, acc, _ = c
+                action = ride_act(state.obs, t)
+                return ride_fold(c, action, shard_data(v_step(state, action)), t)
+            state, acc, t = jax.lax.fori_loop(jnp.minimum(carry[2], length), length, one, carry)
+            return evaluation.summary(acc)
+
+        return (ride_act, ride_fold), (*evaluation.reset(key), jnp.zeros((), jnp.int32)), finish
+
+    def chunk_loop(rs: RunState, prefill=False, ride=False):
         """The chunk's iterations: `iterations_per_chunk` training ones, or with `prefill` the
         run's `prefill_iterations` random-action ones, from reset envs. `prefill` is a bool
         scalar, traced in the CLI's programs: one program (one compile of the physics step and
         the update) runs both, and its loop's trip count is read on the device. Returns the
-        new state, the iterations' (SAC metrics, finished-episode) sums and the evaluation key."""
+        new state, the iterations' (SAC metrics, finished-episode) sums and the evaluation key.
+        With `ride` (a Python bool) the evaluation of the incoming policy with that key is
+        stepped beside the envs (`train_chunk_riding`): its metrics come fourth."""
         prefill = jnp.asarray(prefill, bool)
         key, k_start, k_eval = jax.random.split(rs.key, 3)
+        ride_fns = ride_carry = finish = None
+        if ride:
+            ride_fns, ride_carry, finish = riding_evaluation(rs.sac, k_eval)
         # Finished envs restart from these states; drawn anew each chunk for diversity.
         start = shard_data(v_reset(jax.random.split(k_start, n_envs)))
         env_state = jax.tree.map(lambda a, b: jnp.where(prefill, a, b), start, rs.env_state)
@@ -445,13 +540,16 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         # Zeros of the finished episodes' sums, of their dtypes: no env has finished.
         finished = finished_sums(EpisodeStats.zeros(n_envs), jnp.zeros(n_envs, bool),
                                  rs.env_state.info["returned"])
-        carry = (rs, start, jnp.zeros((n_envs, env.action_size)), (no_updates, finished))
-        rs, _, _, sums = jax.lax.fori_loop(
-            0, jnp.where(prefill, n_pre, ipc), lambda i, c: iteration(c, prefill, no_updates),
-            carry)
+        carry = (rs, start, jnp.zeros((n_envs, env.action_size)), (no_updates, finished),
+                 ride_carry)
+        rs, _, _, sums, ride_carry = jax.lax.fori_loop(
+            0, jnp.where(prefill, n_pre, ipc),
+            lambda i, c: iteration(c, prefill, no_updates, ride_fns), carry)
         # As the run's first chunk sees them: episode sums from the end of the prefill on.
         rs = rs.replace(episodes=jax.tree.map(lambda a, b: jnp.where(prefill, a, b),
                                               EpisodeStats.zeros(n_envs), rs.episodes))
+        if ride:
+            return rs, sums, k_eval, finish(ride_carry)
         return rs, sums, k_eval
 
     def train_chunk(rs: RunState, prefill=False) -> tuple[RunState, dict, jax.Array]:
@@ -460,7 +558,22 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         `prefill` (a bool scalar: see `chunk_loop`) it is the run's prefill instead, from
         `start`'s state, and its metrics mean nothing."""
         TRACE_COUNTS["run_chunk"] += 1
-        rs, (sac_m, fin), k_eval = chunk_loop(rs, prefill)
+        rs, sums, k_eval = chunk_loop(rs, prefill)
+        return rs, training_metrics(rs, sums), k_eval
+
+    def train_chunk_riding(rs: RunState, prefill=False) -> tuple[RunState, dict, dict]:
+        """`train_chunk` with the evaluation of the incoming policy (`rs.sac`) stepped in the
+        same physics calls as the training envs, finished alone where the chunk has fewer env
+        steps than an episode: (new state, training metrics, that evaluation's metrics, equal to
+        `evaluate_chunk(rs.sac, riding_key(rs))`)."""
+        TRACE_COUNTS["run_chunk"] += 1
+        rs, sums, _, ev = chunk_loop(rs, prefill, ride=True)
+        ev["nonfinite/eval_return"] = 1.0 - _all_finite(ev["eval/return"])
+        return rs, training_metrics(rs, sums), ev
+
+    def training_metrics(rs: RunState, sums) -> dict:
+        """A chunk's training metrics from its iterations' sums."""
+        sac_m, fin = sums
         n_ep = jnp.maximum(fin["episodes"], 1)
         # SAC's metrics get a sac/ prefix; the retraining step's are already namespaced.
         metrics = {(k if "/" in k else f"sac/{k}"): v / ipc for k, v in sac_m.items()}
@@ -479,7 +592,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                                                      rs.sac.log_alpha)),
             "nonfinite/losses": 1.0 - _all_finite(sac_m),
         })
-        return rs, metrics, k_eval
+        return metrics
 
     def evaluate_chunk(sac_state: SACState, key) -> dict:
         """The chunk's evaluation (`evaluate`) and its non-finite flag."""
@@ -510,7 +623,12 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             sac_state, env_state, episodes, start, key, random_actions=False)[:4],
         store, sample, update, updates)
     return Trainer(config, env, sac, buffer, init, run_chunk, evaluate, retrainer, mesh, stages,
-                   train_chunk, evaluate_chunk, start)
+                   train_chunk, evaluate_chunk, start, train_chunk_riding)
+
+
+def riding_key(rs: RunState) -> jax.Array:
+    """The key `Trainer.train_chunk_riding(rs)` evaluates `rs.sac` with (one seed)."""
+    return jax.random.split(rs.key, 3)[2]
 
 
 def make_train(config: Config, initial_networks: dict | None = None
@@ -673,3 +791,15 @@ def compiled_chunk_parts(trainer: Trainer, layout=None):
             _jit_over_seeds(trainer, trainer.evaluate_chunk,
                             (None if state is None else state.sac, keys), keys))
 
+
+def compiled_chunk_riding(trainer: Trainer, layout=None):
+    """`Trainer.train_chunk_riding` vmapped over seeds and jitted, laid out as
+    `compiled_chunk_parts` lays out the training part (run state donated, `prefill_flag`
+    beside it), and `riding_key` over seeds: the chunk that evaluates the incoming policy in
+    its own physics calls, and the key that evaluation uses (for `evaluate_chunk` of a last
+    policy, which no chunk follows)."""
+    keys, state = layout or seed_layout(trainer)
+    return (_jit_over_seeds(trainer, trainer.train_chunk_riding,
+                            (state, _flag_sharding(trainer)), (state, keys, keys), donate=0,
+                            in_axes=(0, None)),
+            _jit_over_seeds(trainer, riding_key, (state,), keys))
