@@ -61,6 +61,20 @@ def test_encoder_step_bench_agrees_with_the_pair_loss(tmp_path):
     assert res["max_abs_difference"] < 1e-4 and res["now_ms"] > 0 and res["before_ms"] > 0
 
 
+@pytest.mark.slow  # ~30 s on a 2-core CPU; the equality itself is test_train's
+def test_riding_evaluation_bench_times_both_paths_and_compares_their_evaluations(tmp_path):
+    out = tmp_path / "riding.json"
+    p = _run("benchmarks/bench_riding_evaluation.py", "--train-args",
+             "--env probe --phase train --size demo --num-seeds 2", "--chunks", "1",
+             "--out", str(out))
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert len(res["seconds"]["A"]) == len(res["seconds"]["B"]) == 1
+    assert res["ratio_riding_to_separate"] > 0 and res["num_seeds"] == 2
+    # The same episodes of the same policy: equal up to the sums' rounding.
+    assert max(res["max_abs_difference_of_the_evaluations"].values()) < 1e-3
+
+
 def test_torch_sero_bench_refuses_to_run_without_pytorch(tmp_path):
     try:
         import torch  # noqa: F401

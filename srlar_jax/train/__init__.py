@@ -90,7 +90,8 @@ class Trainer(NamedTuple):
     then `run_chunk(rs, True)` (the replay prefill), then `run_chunk(rs)` per chunk; `init`
     is the first two together. `run_chunk` is `train_chunk` then `evaluate_chunk`, which the
     CLI compiles apart; `compiled_seed_functions` and `compiled_chunk_parts` vmap them over
-    seeds, `make_train` scans them into one function of a key."""
+    seeds, `make_train` scans them into one function of a key. `train_chunk_riding` is
+    `train_chunk` evaluating the incoming policy beside its envs (`compiled_chunk_riding`)."""
 
     config: Config
     env: envs.RecoveryEnv
@@ -564,8 +565,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     def train_chunk_riding(rs: RunState, prefill=False) -> tuple[RunState, dict, dict]:
         """`train_chunk` with the evaluation of the incoming policy (`rs.sac`) stepped in the
         same physics calls as the training envs, finished alone where the chunk has fewer env
-        steps than an episode: (new state, training metrics, that evaluation's metrics, equal to
-        `evaluate_chunk(rs.sac, riding_key(rs))`)."""
+        steps than an episode: (new state, training metrics, that evaluation's metrics: the
+        episodes of `evaluate_chunk(rs.sac, riding_key(rs))`, though the larger physics batch
+        may round differently and contacts grow it)."""
         TRACE_COUNTS["run_chunk"] += 1
         rs, sums, _, ev = chunk_loop(rs, prefill, ride=True)
         ev["nonfinite/eval_return"] = 1.0 - _all_finite(ev["eval/return"])
