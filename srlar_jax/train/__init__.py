@@ -207,7 +207,12 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
     from fresh resets. Returns (`evaluate(sac_state, key) -> metrics`, `skipped() -> the
     same metrics, all zero`: a chunk without an evaluation)."""
     parts, skipped = make_evaluation_parts(config, env, sac, shard_data)
+    return rollout_evaluation(config, env, parts, shard_data), skipped
 
+
+def rollout_evaluation(config: Config, env: envs.RecoveryEnv, parts: EvaluationParts,
+                       shard_data: Callable = lambda tree: tree) -> Callable:
+    """`evaluate(sac_state, key) -> metrics` of `parts` as one rollout."""
     def evaluate(sac_state: SACState, key) -> dict:
         """Deterministic-policy episodes from fresh resets (`envs.rollout`, as
         `evaluate.make_rollout` runs them); recovery figures included."""
@@ -215,7 +220,7 @@ def make_evaluation(config: Config, env: envs.RecoveryEnv, sac: SAC,
                                  config.episode_length, parts.fold, parts.init, shard_data)
         return parts.summary(acc)
 
-    return evaluate, skipped
+    return evaluate
 
 
 def make_collector(config: Config, env: envs.RecoveryEnv, sac: SAC,
@@ -409,8 +414,8 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
     shard_data = lambda tree, axis=0: parallel.constrain(mesh, tree, axis)  # noqa: E731
     n_envs = config.num_envs
     v_reset = jax.vmap(env.reset)
-    evaluate, no_evaluation = make_evaluation(config, env, sac, shard_data)
-    evaluation, _ = make_evaluation_parts(config, env, sac, shard_data)
+    evaluation, no_evaluation = make_evaluation_parts(config, env, sac, shard_data)
+    evaluate = rollout_evaluation(config, env, evaluation, shard_data)
     v_step = jax.vmap(env.step)
     collect = make_collector(config, env, sac, shard_data)
     store = make_store(config, buffer, retrainer, plugin, shard_data)
@@ -491,9 +496,9 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         return rs, start, held, sums, ride_carry
 
     def riding_evaluation(sac_state: SACState, key):
-        """(act, fold), their first carry and the steps left after `steps_done` of an
-        evaluation of `sac_state` with `key` stepped beside the training envs: the same
-        episodes as `evaluate(sac_state, key)`."""
+        """An evaluation of `sac_state` with `key` stepped beside the training envs, the
+        episodes of `evaluate(sac_state, key)`: ((act, fold) for `collect`'s `ride`, its first
+        carry (env states, sums, step 0), `finish(carry) -> metrics`, which steps the rest)."""
         act, keys = evaluation.actor(sac_state), evaluation.action_keys(key)
         length = config.episode_length
 
@@ -501,7 +506,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
             return act(obs, keys[jnp.minimum(t, length - 1)])
 
         def ride_fold(carry, action, nstate, t):
-            state, acc, _ = carry
+            acc = carry[1]
             acc = jax.tree.map(lambda new, old: jnp.where(t < length, new, old),
                                evaluation.fold(acc, action, nstate)[0], acc)
             return nstate, acc, t + 1
@@ -509,11 +514,10 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         def finish(carry):
             """The steps the chunk's iterations left, the evaluation's envs stepped alone."""
             def one(t, c):
-                state, acc, _ = c
-                action = ride_act(state.obs, t)
-                return ride_fold(c, action, shard_data(v_step(state, action)), t)
-            state, acc, t = jax.lax.fori_loop(jnp.minimum(carry[2], length), length, one, carry)
-            return evaluation.summary(acc)
+                action = ride_act(c[0].obs, t)
+                return ride_fold(c, action, shard_data(v_step(c[0], action)), t)
+            carry = jax.lax.fori_loop(jnp.minimum(carry[2], length), length, one, carry)
+            return evaluation.summary(carry[1])
 
         return (ride_act, ride_fold), (*evaluation.reset(key), jnp.zeros((), jnp.int32)), finish
 
