@@ -90,6 +90,11 @@ class RunOptions:
     after the training program, so the first training step waits only on the training
     program's compile; --no-split-evaluation compiles the two as one program. Timings:
     docs/design-notes.md."""
+    riding_evaluation: bool = False
+    """Evaluate each chunk's policy during the next chunk, its envs stepped in the same physics
+    calls as the training envs (`train.compiled_chunk_riding`); a chunk's metrics row is then
+    written after the next chunk, the last one's after its own evaluation. Not yet timed on a
+    GPU: docs/design-notes.md."""
     time_limit: Optional[float] = None
     """Stop before a chunk that would end past this many seconds of wall clock (compile
     included, judged by the last chunk's time); the run is then saved with the chunks it

@@ -72,6 +72,12 @@ def per_method(cfg) -> str:
     return f"{n} seed" + ("s" if n > 1 else "")
 
 
+def pending_name(ckpt: pathlib.Path) -> str:
+    """The file beside checkpoint `ckpt` that keeps its chunk's metrics row until the next
+    chunk's evaluation (--riding-evaluation)."""
+    return f"pending_{ckpt.name.split('_')[1]}.json"
+
+
 def fmt_time(s: float) -> str:
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
@@ -119,12 +125,16 @@ class ChunkStep:
     (--split-evaluation) that program returns the evaluation's key beside them, and the
     evaluation runs as a program of its own: `compiling`'s second, compiled beside the first
     chunk and waited for only when the first evaluation is due; `evaluate_compile_seconds`
-    then says how long its compile took."""
+    then says how long its compile took. With `riding` (--riding-evaluation) the chunk's
+    program returns the incoming policy's evaluation beside its training metrics, and
+    `evaluate_last` evaluates a last policy with `compiling`'s second and third programs."""
 
-    def __init__(self, chunk, compiling: BackgroundCompile, split: bool, trainer):
+    def __init__(self, chunk, compiling: BackgroundCompile, split: bool, trainer,
+                 riding: bool = False):
         from srlar_jax import train as train_lib  # as in run: the CLI's --help stays fast
 
-        self.chunk, self._compiling, self.split = chunk, compiling, split
+        self.chunk, self._compiling, self.split, self.riding = chunk, compiling, split, riding
+        self._last = None  # riding: (evaluate, key_of), compiled 2nd and 3rd
         self._prefill = train_lib.prefill_flag(trainer, True)
         self._train = train_lib.prefill_flag(trainer, False)
         self._evaluate, self.evaluate_compile_seconds = None, None
@@ -137,6 +147,8 @@ class ChunkStep:
 
     def __call__(self, rs):
         self.waited = 0.0
+        if self.riding:  # (state, training metrics, the incoming policy's evaluation)
+            return self.chunk(rs, self._train)
         if not self.split:
             return self.chunk(rs, self._train)
         rs, m, k_eval = self.chunk(rs, self._train)
@@ -151,6 +163,21 @@ class ChunkStep:
         m.update(jax.block_until_ready(self._evaluate(rs.sac, k_eval)))
         self.evaluation_seconds = time.time() - t
         return rs, m
+
+    def evaluate_last(self, rs):
+        """Riding: the evaluation of `rs`'s policy, which no chunk follows, with the key a next
+        chunk would have used (`train.riding_key`)."""
+        self.waited = 0.0
+        if self._last is None:
+            t = time.time()
+            (evaluate, self.evaluate_compile_seconds), (key_of, _) = (
+                self._compiling.result(1), self._compiling.result(2))
+            self._last, self.waited = (evaluate, key_of), time.time() - t
+        evaluate, key_of = self._last
+        t = time.time()
+        m = jax.block_until_ready(evaluate(rs.sac, key_of(rs)))
+        self.evaluation_seconds = time.time() - t
+        return m
 
 
 def compiling() -> bool:
@@ -172,11 +199,23 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     trainer = train_lib.make_trainer(cfg, initial, mesh)
     layout = train_lib.seed_layout(trainer)
     start, chunk = train_lib.compiled_seed_functions(trainer, layout)
-    if options.split_evaluation:
+    riding = options.riding_evaluation
+    split = options.split_evaluation and not riding
+    if split or riding:
         chunk, evaluate = train_lib.compiled_chunk_parts(trainer, layout)
+    if riding:  # the chunk evaluates its incoming policy; the last one's needs its own
+        chunk, key_of = train_lib.compiled_chunk_riding(trainer, layout)
     keys = train_lib.seed_keys(cfg, mesh)
     ckpt_dir = run_dir / "checkpoints"
     done = rundir.committed_checkpoints(ckpt_dir) if resumed else []
+    pending = None  # riding: the last chunk's row without its evaluation (the next chunk's)
+    if done and (ckpt_dir / pending_name(done[-1])).exists():
+        if not riding:
+            raise rundir.RunDirError(
+                f"--resume {run_dir}: the run evaluates each chunk during the next one "
+                "(--riding-evaluation); resume it with that flag")
+        pending = json.loads((ckpt_dir / pending_name(done[-1])).read_text())
+        pending["metrics"] = {k: np.asarray(v) for k, v in pending["metrics"].items()}
     t0 = time.time()
     abstract = jax.eval_shape(start, keys)
     # The chunk program compiles in a thread (XLA releases the GIL) while `start` (networks,
@@ -186,7 +225,8 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     # --split-evaluation the evaluation's program compiles after it, beside the prefill and
     # the first chunk's training, and is waited for only when the first evaluation is due.
     compiling = BackgroundCompile((chunk, (abstract, train_lib.abstract_flag())),
-                                   *([(evaluate, (abstract.sac, keys))] if options.split_evaluation else []))
+                                   *([(evaluate, (abstract.sac, keys))] if split or riding else []),
+                                   *([(key_of, (abstract,))] if riding else []))
     if done:
         # The whole run state (networks, optimisers, buffer, envs, keys) of the last chunk.
         rs = checkpoint.restore_pytree(done[-1], abstract)
@@ -214,7 +254,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     chunk, t_compile = compiling.result()
     if main_process:
         record_compile_time(options.compile_cache, cfg, t_compile)
-    step = ChunkStep(chunk, compiling, options.split_evaluation, trainer)
+    step = ChunkStep(chunk, compiling, split, trainer, riding)
     parallel.barrier("chunk compiled")
     prefill_note = ""
     if not done:
@@ -230,7 +270,7 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     csv_path = run_dir / "metrics.csv"
     writer, kept_rows = None, []
     if resumed and main_process:
-        kept_rows = rundir.keep_csv_rows(csv_path, start_chunk)
+        kept_rows = rundir.keep_csv_rows(csv_path, start_chunk - (pending is not None))
     if main_process:
         ckpt_dir.mkdir(exist_ok=True)
     chunk_times, last = [], {}
@@ -243,9 +283,14 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
     def save_checkpoint(chunks_done: int):
         path = ckpt_dir / f"chunk_{chunks_done:05d}"
         if chunks_done > start_chunk and not path.exists():
+            if pending is not None and main_process:  # before the checkpoint that needs it
+                checkpoint.write_json(ckpt_dir / pending_name(path), {
+                    **pending, "metrics": {k: np.asarray(v).tolist()
+                                           for k, v in pending["metrics"].items()}})
             checkpoint.save_pytree(path, rs)
             for old in rundir.committed_checkpoints(ckpt_dir)[:-options.keep_checkpoints]:
                 shutil.rmtree(old, ignore_errors=True)
+                (ckpt_dir / pending_name(old)).unlink(missing_ok=True)
 
     policies_dir = run_dir / "policies"
     if options.policy_every and main_process:
@@ -270,28 +315,35 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
         if resumed:
             resume_step = int(float(kept_rows[-1]["env_steps"])) if kept_rows else 0
         tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=resume_step, flush_secs=30)
+    def nonfinite(m) -> list[str]:
+        return [k.split("/", 1)[1] for k, v in m.items()
+                if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
+
+    def stop_nonfinite(bad, chunk_no: int, steps: int) -> int:
+        good = rundir.committed_checkpoints(ckpt_dir)
+        print(f"error: non-finite {', '.join(bad)} in chunk {chunk_no} (by env step "
+              f"{steps}); stopped. Last good checkpoint: "
+              f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
+        if tb is not None:
+            tb.close()
+        return 3
+
+    def with_ratio(m: dict) -> dict:
+        if pretrained_return:
+            # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
+            # normal-env return.
+            m["eval/return_ratio_to_pretrained"] = np.asarray(m["eval/return"]) / pretrained_return
+        return m
+
     with open(csv_path if main_process else os.devnull, "a" if resumed_csv else "w",
               newline="") as f:
-        for c in range(start_chunk, cfg.num_chunks):
-            if (options.time_limit is not None and chunk_times
-                    and time.time() - t0 + chunk_times[-1] > options.time_limit):
-                stopped_early = True
-                save_checkpoint(c)
-                print(f"  time limit of {options.time_limit:.0f}s reached after {c} of "
-                      f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
-                break
-            tc = time.time()
-            rs, m = step(rs)
-            m = dict(parallel.to_host(m))
-            if pretrained_return:
-                # The paper's scale-free figure: retrained (OOD-zeroed) return over pi_pre's
-                # normal-env return.
-                m["eval/return_ratio_to_pretrained"] = np.asarray(m["eval/return"]) / pretrained_return
-            dt = time.time() - tc
-            chunk_times.append(dt - step.waited)  # the rate to expect of later chunks
-            wall = time.time() - t0
+        def emit(chunk_no: int, m: dict, wall: float, dt: float, rate_seconds: float):
+            """Writes chunk `chunk_no`'s rows (metrics.csv, TensorBoard); (3, "") where a value is
+            not finite, else (None, its progress line)."""
+            nonlocal writer, last
+            m = with_ratio(m)
             steps = int(np.asarray(m["env_steps"])[0])
-            rows = [{"chunk": c + 1, "seed": s, **({"method": seed_labels[s]} if by_method else {}),
+            rows = [{"chunk": chunk_no, "seed": s, **({"method": seed_labels[s]} if by_method else {}),
                      "wall_time": round(wall, 3), "chunk_seconds": round(dt, 3),
                      "evaluation_seconds": round(step.evaluation_seconds, 3),
                      **{k: float(np.asarray(v)[s]) for k, v in m.items()}}
@@ -302,33 +354,20 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
             f.flush()
             if main_process:
                 os.fsync(f.fileno())
-            sps = cfg.env_steps_per_chunk * cfg.num_seeds / chunk_times[-1]
+            sps = cfg.env_steps_per_chunk * cfg.num_seeds / rate_seconds
             if tb is not None:
                 for k, v in m.items():
                     if k != "env_steps":
                         tb.add_scalar(k, float(np.mean(np.asarray(v))), steps)
                 tb.add_scalar("perf/env_steps_per_second", sps, steps)
                 tb.flush()
-            bad = [k.split("/", 1)[1] for k, v in m.items()
-                   if k.startswith("nonfinite/") and np.any(np.asarray(v) > 0)]
+            bad = nonfinite(m)
             if bad:
-                good = rundir.committed_checkpoints(ckpt_dir)
-                print(f"error: non-finite {', '.join(bad)} in chunk {c + 1} (by env step "
-                      f"{steps}); stopped. Last good checkpoint: "
-                      f"{good[-1] if good else 'none (the first chunk failed)'}", file=sys.stderr)
-                if tb is not None:
-                    tb.close()
-                return 3
-            # The snapshot before the checkpoint: a run killed between the two redoes the chunk
-            # and finds its snapshot written (the same state: a resumed run equals the unbroken).
-            if options.policy_every and (c + 1) % options.policy_every == 0:
-                save_policy_snapshot(c + 1)
-            if (c + 1) % options.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
-                save_checkpoint(c + 1)
-            eta = np.median(chunk_times[-3:]) * (cfg.num_chunks - c - 1)
+                return stop_nonfinite(bad, chunk_no, steps), ""
+            eta = np.median(chunk_times[-3:]) * (cfg.num_chunks - chunk_no)
             ev = np.asarray(m["eval/return"])
             last = {k: np.asarray(v) for k, v in m.items()}
-            line = f"[chunk {c + 1}/{cfg.num_chunks}] env steps {fmt_steps(steps)} | {fmt_steps(sps)} env steps/s | "
+            line = f"[chunk {chunk_no}/{cfg.num_chunks}] env steps {fmt_steps(steps)} | {fmt_steps(sps)} env steps/s | "
             if by_method:
                 of = lambda k, f: method_means(m[k], seed_labels, f)  # noqa: E731
                 line += f"eval return {of('eval/return', '.1f')} | returned {of('eval/returned_fraction', '.2f')}"
@@ -343,7 +382,65 @@ def run(cfg, options, run_dir: pathlib.Path, initial: dict | None, mesh,
                              f"{np.mean(m['eval/steps_to_return']):.0f} steps")
                     if pretrained_return:
                         line += f" | ratio {np.mean(m['eval/return_ratio_to_pretrained']):.2f}"
-            print(line + f" | ETA {fmt_time(eta)}", flush=True)
+            return None, line + f" | ETA {fmt_time(eta)}"
+
+        for c in range(start_chunk, cfg.num_chunks):
+            if (options.time_limit is not None and chunk_times
+                    and time.time() - t0 + chunk_times[-1] > options.time_limit):
+                stopped_early = True
+                save_checkpoint(c)
+                print(f"  time limit of {options.time_limit:.0f}s reached after {c} of "
+                      f"{cfg.num_chunks} chunks; saving the run as it stands", flush=True)
+                break
+            tc = time.time()
+            if riding:  # this chunk's training metrics; the last chunk's evaluation
+                rs, m, ev = step(rs)
+                m, ev = dict(parallel.to_host(m)), dict(parallel.to_host(ev))
+            else:
+                rs, m = step(rs)
+                m = dict(parallel.to_host(m))
+            dt = time.time() - tc
+            chunk_times.append(dt - step.waited)  # the rate to expect of later chunks
+            wall = time.time() - t0
+            lines = []  # printed once the checkpoint is in: a killed run's last line is resumable
+            if riding:
+                if pending is not None:
+                    status, line = emit(pending["chunk"], {**pending["metrics"], **ev},
+                                        pending["wall"], pending["dt"], pending["rate"])
+                    if status:
+                        return status
+                    lines.append(line)
+                bad = nonfinite(m)
+                if bad:
+                    return stop_nonfinite(bad, c + 1, int(np.asarray(m["env_steps"])[0]))
+                pending = {"chunk": c + 1, "metrics": m, "wall": wall, "dt": dt,
+                           "rate": chunk_times[-1]}
+            else:
+                status, line = emit(c + 1, m, wall, dt, chunk_times[-1])
+                if status:
+                    return status
+                lines.append(line)
+            # The snapshot before the checkpoint: a run killed between the two redoes the chunk
+            # and finds its snapshot written (the same state: a resumed run equals the unbroken).
+            if options.policy_every and (c + 1) % options.policy_every == 0:
+                save_policy_snapshot(c + 1)
+            if (c + 1) % options.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
+                save_checkpoint(c + 1)
+            for line in lines:
+                print(line, flush=True)
+        if riding and pending is not None:
+            # The last policy, which no chunk follows: its own evaluation. Where the time limit
+            # stopped the run, only for the summary and the export (the resumed run's next chunk
+            # evaluates it for the row, as an unbroken run does).
+            m = {**pending["metrics"], **dict(parallel.to_host(step.evaluate_last(rs)))}
+            if stopped_early:
+                last = {k: np.asarray(v) for k, v in with_ratio(m).items()}
+            else:
+                status, line = emit(pending["chunk"], m, pending["wall"], pending["dt"],
+                                    pending["rate"])
+                if status:
+                    return status
+                print(line, flush=True)
 
     if tb is not None:
         tb.close()

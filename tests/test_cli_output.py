@@ -285,6 +285,7 @@ def test_the_first_chunk_waits_only_for_the_compile_left_after_its_training(monk
     step.chunk = lambda rs, flag: (rs, {"train/return": Pending(t0 + 0.3)}, None)
     step._compiling, step.split, step._train = Compiling(t0 + 0.5), True, False
     step._evaluate, step.evaluate_compile_seconds, step.waited = None, None, 0.0
+    step.riding = False
     _, m = step(RS())
     assert set(m) == {"train/return", "eval/return"}
     assert 0.1 < step.waited < 0.42  # not the 0.5 s from dispatch

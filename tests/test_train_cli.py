@@ -194,12 +194,15 @@ def _data_rows(path):
         return []
 
 
-def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
+@pytest.mark.parametrize("riding", [False, True], ids=["", "riding-evaluation"])
+def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path, riding):
+    # riding: each chunk's row waits for the next chunk's evaluation, kept beside the checkpoint.
     import random
     import time
 
+    run_args = [*RESUME_RUN, *(["--riding-evaluation"] if riding else [])]
     unbroken = tmp_path / "unbroken"
-    r = _cli(*RESUME_RUN, "--run-dir", str(unbroken))
+    r = _cli(*run_args, "--run-dir", str(unbroken))
     assert r.returncode == 0, r.stdout + r.stderr
 
     # The same run, killed with SIGKILL at random moments after its first rows appear (in a
@@ -209,7 +212,7 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
     # test_parallel runs the CLI with --no-split-evaluation.)
     run, rng = tmp_path / "killed", random.Random(0)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    args = [*RESUME_RUN, "--run-dir", str(run)]
+    args = [*run_args, "--run-dir", str(run)]
     kills, log = 0, tmp_path / "launches.log"
     while True:
         with open(log, "a") as out:
@@ -226,7 +229,10 @@ def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path):
             proc.wait()
             kills += 1
             # The run's whole command again, then a bare --resume (the run's own command).
-            args = [*RESUME_RUN, "--resume", str(run)] if kills == 1 else ["--resume", str(run)]
+            args = [*run_args, "--resume", str(run)] if kills == 1 else ["--resume", str(run)]
+            if riding and kills == 1 and list((run / "checkpoints").glob("pending_*.json")):
+                r = _cli("--resume", str(run), "--no-riding-evaluation")
+                assert r.returncode == 2 and "--riding-evaluation" in r.stderr, r.stderr
             continue
         assert proc.wait() == 0, log.read_text()[-3000:]
         break

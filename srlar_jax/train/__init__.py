@@ -511,12 +511,14 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
                                evaluation.fold(acc, action, nstate)[0], acc)
             return nstate, acc, t + 1
 
-        def finish(carry):
-            """The steps the chunk's iterations left, the evaluation's envs stepped alone."""
+        def finish(carry, prefill):
+            """The steps the chunk's iterations left, the evaluation's envs stepped alone (none
+            in a prefill, whose evaluation nobody reads)."""
             def one(t, c):
                 action = ride_act(c[0].obs, t)
                 return ride_fold(c, action, shard_data(v_step(c[0], action)), t)
-            carry = jax.lax.fori_loop(jnp.minimum(carry[2], length), length, one, carry)
+            first = jnp.where(prefill, length, jnp.minimum(carry[2], length))
+            carry = jax.lax.fori_loop(first, length, one, carry)
             return evaluation.summary(carry[1])
 
         return (ride_act, ride_fold), (*evaluation.reset(key), jnp.zeros((), jnp.int32)), finish
@@ -554,7 +556,7 @@ def make_trainer(config: Config, initial_networks: dict | None = None,
         rs = rs.replace(episodes=jax.tree.map(lambda a, b: jnp.where(prefill, a, b),
                                               EpisodeStats.zeros(n_envs), rs.episodes))
         if ride:
-            return rs, sums, k_eval, finish(ride_carry)
+            return rs, sums, k_eval, finish(ride_carry, prefill)
         return rs, sums, k_eval
 
     def train_chunk(rs: RunState, prefill=False) -> tuple[RunState, dict, jax.Array]:
