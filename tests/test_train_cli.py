@@ -194,9 +194,12 @@ def _data_rows(path):
         return []
 
 
-@pytest.mark.parametrize("riding", [False, True], ids=["", "riding-evaluation"])
+@pytest.mark.parametrize("riding", [
+    pytest.param(False, id=""),
+    pytest.param(True, marks=pytest.mark.slow, id="riding-evaluation")])
 def test_cli_resume_after_sigkill_equals_an_unbroken_run(tmp_path, riding):
-    # riding: each chunk's row waits for the next chunk's evaluation, kept beside the checkpoint.
+    # riding (--riding-evaluation, off by default; under -m slow): each chunk's row waits for the
+    # next chunk's evaluation, kept beside the checkpoint.
     import random
     import time
 
