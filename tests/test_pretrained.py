@@ -33,7 +33,8 @@ def test_shipped_policy_loads_with_its_metadata(name, model):
 
 def test_every_task_ships_its_brax_policies():
     assert _shipped("srlar") >= [(t, "brax") for t in envs.TASKS]
-    assert set(_shipped("sero")) >= {(t, "brax") for t in envs.TASKS} | {("ant", "sero"), ("hopper", "sero")}
+    assert set(_shipped("sero")) >= ({(t, "brax") for t in envs.TASKS}
+                                     | {("ant", "sero"), ("hopper", "sero")})
 
 
 @pytest.mark.parametrize("name,model", _shipped("sero"))
